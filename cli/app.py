@@ -1,0 +1,22 @@
+"""railcal command line: one thin module per command, the logic lives in the library."""
+
+from __future__ import annotations
+
+import typer
+
+from railcal.cli import criterion, simulate
+
+app = typer.Typer(
+    name="railcal",
+    help="On-line injector calibration from the exhaust O2 fraction (Yan & Wang 2011, EILC) over CAN.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+
+app.command("simulate")(simulate.command)
+app.command("criterion")(criterion.command)
+
+
+def main() -> None:  # console-script entry point
+    app()

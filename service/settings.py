@@ -1,0 +1,147 @@
+"""Configuration sections shared by scenarios and the daemon (pydantic, strict: unknown keys are errors).
+
+Keys carry their unit in the name where a reader could doubt it (``_pa``, ``_k``, ``_m3``, ``_mg``);
+the numerics get SI values through the ``to_*`` helpers.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from pathlib import Path
+from typing import Annotated, Literal, TypeVar
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from railcal.errors import ConfigError
+from railcal.numerics.eilc import EilcSettings
+from railcal.numerics.geometry import EngineGeometry
+from railcal.numerics.injector import Injector
+
+PosFloat = Annotated[float, Field(gt=0, allow_inf_nan=False)]
+Fraction = Annotated[float, Field(ge=0, le=1, allow_inf_nan=False)]
+
+
+class Strict(BaseModel):
+    """Base: unknown keys are errors, values are validated on assignment, NaN is refused."""
+
+    model_config = ConfigDict(extra="forbid", validate_assignment=True, allow_inf_nan=False)
+
+
+class EngineSection(Strict):
+    """Engine geometry and valve events (SPEC 9 / appendix A defaults: 6.4 L V8 diesel)."""
+
+    cylinders: int = Field(8, ge=1, le=24)
+    bore_m: PosFloat = 0.098
+    stroke_m: PosFloat = 0.106
+    conrod_m: PosFloat = 0.170
+    compression_ratio: float = Field(17.5, gt=1, le=40)
+    ivo_deg: float = Field(-6.0, description="intake valve opening, crank deg after gas-exchange TDC")
+    evc_deg: float = Field(18.0, description="exhaust valve closing, crank deg after gas-exchange TDC")
+    ivc_deg: float = Field(215.0, gt=90, lt=360, description="intake valve closing, crank deg")
+    overlap_area_ratio: float = Field(0.010, gt=0, le=0.5)
+    exhaust_manifold_volume_m3: PosFloat = 2.5e-3
+    intake_manifold_volume_m3: PosFloat = 4.0e-3
+    exhaust_events_per_step: int = Field(1, ge=1, le=24)
+
+    @model_validator(mode="after")
+    def _overlap(self) -> "EngineSection":
+        if not self.ivo_deg < self.evc_deg:
+            raise ValueError("ivo_deg must be before evc_deg (the valve overlap)")
+        if 2 * self.conrod_m <= self.stroke_m:
+            raise ValueError("conrod_m must exceed half the stroke")
+        return self
+
+    def to_geometry(self) -> EngineGeometry:
+        return EngineGeometry(
+            n_cyl=self.cylinders, bore_m=self.bore_m, stroke_m=self.stroke_m, conrod_m=self.conrod_m,
+            compression_ratio=self.compression_ratio, ivo_deg=self.ivo_deg, evc_deg=self.evc_deg,
+            ivc_deg=self.ivc_deg, overlap_area_ratio=self.overlap_area_ratio,
+            exhaust_manifold_volume_m3=self.exhaust_manifold_volume_m3,
+            intake_manifold_volume_m3=self.intake_manifold_volume_m3,
+            exhaust_events_per_step=self.exhaust_events_per_step,
+        )
+
+
+class InjectorSection(Strict):
+    """Orifice injector data of eq (31)."""
+
+    discharge_coefficient: float = Field(gt=0, le=1.5)
+    area_m2: float = Field(gt=0, lt=1e-5)
+    fuel_density_kg_m3: float = Field(gt=500, lt=1200)
+
+    def to_injector(self) -> Injector:
+        return Injector(self.discharge_coefficient, self.area_m2, self.fuel_density_kg_m3)
+
+
+class LearningSection(Strict):
+    """The EILC law (eq 39) and its safety limits."""
+
+    gains: tuple[float, float] | Literal["auto"] = Field(
+        (-1.2, -1.2), description="(L, K) of eq 39, or 'auto' to design them from criterion (54)")
+    cycles_per_iteration: int = Field(10, ge=1, le=1000)
+    lead: int = Field(1, ge=1, description="error lead in cycles; 1 + the lambda transport delay (SPEC 6.7)")
+    activation_cycle: int = Field(110, ge=0, description="first engine cycle with learning (simulation)")
+    theta_min: float = Field(0.8, gt=0, le=1)
+    theta_max: float = Field(1.25, ge=1, le=10)
+    max_step_per_iteration: float = Field(0.05, gt=0, description="largest |theta(k) - theta(k-N)|")
+    initial_errors: Literal["recorded", "zeros"] = "recorded"
+    closure: Literal["eq5", "eq30"] = "eq5"
+    cyl_pressure_pa: float = Field(6e6, ge=0, lt=5e7, description="estimate of in-cylinder pressure at injection")
+    o2_noise_sigma: float = Field(0.001, ge=0, lt=0.05, description="exhaust O2 sensor noise for gains='auto'")
+    fuel_noise_budget_mg: float = Field(0.25, gt=0, description="cycle-mean fuel RMS budget for gains='auto'")
+
+    @field_validator("gains")
+    @classmethod
+    def _gains(cls, v):
+        if v != "auto" and not all(math.isfinite(x) for x in v):
+            raise ValueError("gains must be finite")
+        if v != "auto" and v[0] >= 0:
+            raise ValueError("L (the first gain) must be negative: more theta means less fuel, more O2 (SPEC 5)")
+        return v
+
+    @model_validator(mode="after")
+    def _lead(self) -> "LearningSection":
+        if self.lead > self.cycles_per_iteration:
+            raise ValueError("lead must not exceed cycles_per_iteration")
+        return self
+
+    def eilc_settings(self, gains: tuple[float, float] | None = None) -> EilcSettings:
+        l, k = gains if gains is not None else (self.gains if self.gains != "auto" else (-1.2, -1.2))
+        return EilcSettings(
+            learning_gain=l, compensation_gain=k, cycles_per_iteration=self.cycles_per_iteration,
+            lead=self.lead, theta_min=self.theta_min, theta_max=self.theta_max,
+            max_step_per_iteration=self.max_step_per_iteration,
+        )
+
+
+M = TypeVar("M", bound=BaseModel)
+
+
+def format_validation_error(err: ValidationError, source: str) -> str:
+    """One line per problem: ``source: key.path: reason``."""
+    lines = []
+    for e in err.errors():
+        loc = ".".join(str(p) for p in e["loc"]) or "(top level)"
+        msg = e["msg"]
+        if e["type"] == "extra_forbidden":
+            msg = "unknown key"
+        elif e["type"] == "missing":
+            msg = "required key is missing"
+        lines.append(f"{source}: {loc}: {msg}")
+    return "\n".join(lines)
+
+
+def load_toml_model(model: type[M], path: str | Path, text: str | None = None) -> M:
+    """Read a TOML file into ``model``; any problem becomes a :class:`ConfigError` naming key and reason."""
+    path = Path(path)
+    try:
+        raw = tomllib.loads(text) if text is not None else tomllib.loads(path.read_text())
+    except FileNotFoundError as exc:
+        raise ConfigError(f"{path}: file not found") from exc
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: TOML syntax error: {exc}") from exc
+    try:
+        return model.model_validate(raw)
+    except ValidationError as exc:
+        raise ConfigError(format_validation_error(exc, str(path))) from None

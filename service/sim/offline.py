@@ -1,0 +1,242 @@
+"""Offline closed loop: the calibrator (O2 model + EILC + model injector) against the simulated
+engine, no bus. The order of one cycle follows SPEC appendix A:
+
+1. e(k) = sensor(plant F_e) - sensor(model F^_e)
+2. EILC update -> theta(k) (before ``activation_cycle``: theta = 1, errors recorded)
+3. ET from the model injector, fuel from the real injector at the true rail pressure
+4. plant O2 update with the delivered fuel; model O2 update with the desired fuel and the
+   measured signals (with their faults)
+5. EGR loop; 6. sensor model on both F_e
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from railcal.numerics.criterion import CriterionResult, SensorDynamics, admissible_ranges, evaluate
+from railcal.numerics.eilc import Eilc
+from railcal.numerics.o2model import O2Model, coefficients, gas_masses
+from railcal.numerics.plant import EnginePlant, SensorModel
+from railcal.scenario import Scenario
+from railcal.sim.metrics import fuel_summary
+
+MG = 1e-6  # kg per mg
+
+
+@dataclass
+class Schedule:
+    """Per-cycle arrays of the operating-point schedule (true values, SI)."""
+
+    speed_rpm: np.ndarray
+    p_i: np.ndarray
+    t_i: np.ndarray
+    p_e: np.ndarray
+    t_e: np.ndarray
+    eta_v: np.ndarray
+    egr: np.ndarray
+    m_f_des: np.ndarray
+    rail_mean: np.ndarray
+    point_index: np.ndarray
+    t0_s: np.ndarray
+    cycle_s: np.ndarray
+
+
+def expand_schedule(scn: Scenario, cycles: int) -> Schedule:
+    """Lay the scenario's operating points out over ``cycles`` engine cycles (the last one repeats)."""
+    idx = np.empty(cycles, dtype=int)
+    k = 0
+    for i, p in enumerate(scn.points):
+        n = p.cycles if p.cycles else cycles - k
+        n = min(n, cycles - k)
+        idx[k:k + n] = i
+        k += n
+        if k >= cycles:
+            break
+    idx[k:] = len(scn.points) - 1
+
+    def col(attr: str, scale: float = 1.0) -> np.ndarray:
+        return np.array([getattr(p, attr) * scale for p in scn.points])[idx]
+
+    speed = col("speed_rpm")
+    cycle_s = 120.0 / speed
+    t0 = np.concatenate(([0.0], np.cumsum(cycle_s)[:-1]))
+    return Schedule(speed, col("intake_pressure_pa"), col("intake_temp_k"), col("exhaust_pressure_pa"),
+                    col("exhaust_temp_k"), col("volumetric_efficiency"), col("egr_fraction"),
+                    col("desired_fuel_mg", MG), col("rail_pressure_pa"), idx, t0, cycle_s)
+
+
+@dataclass
+class Trace:
+    """Per-cycle record of a run (CSV columns)."""
+
+    cycle: np.ndarray
+    rpm: np.ndarray
+    desired_mg: np.ndarray
+    actual_mg: np.ndarray
+    theta: np.ndarray
+    fe_predicted: np.ndarray
+    fe_measured: np.ndarray
+    error: np.ndarray
+    learning: np.ndarray
+
+    COLUMNS = ("cycle", "rpm", "desired_mg", "actual_mg", "theta", "fe_predicted", "fe_measured", "error", "learning")
+
+    def write_csv(self, path) -> None:
+        data = np.column_stack([getattr(self, c) for c in self.COLUMNS])
+        fmt = ["%d", "%.3f", "%.6f", "%.6f", "%.7f", "%.7f", "%.7f", "%.4e", "%d"]
+        np.savetxt(path, data, delimiter=",", header=",".join(self.COLUMNS), comments="", fmt=fmt)
+
+
+def _sensor_dynamics(scn: Scenario, cycle_s: float) -> tuple[int, float, int, float]:
+    """(true delay, true lag pole, assumed delay, assumed lag pole) of the lambda sensor."""
+    ls, cal = scn.lambda_sensor, scn.calibrator
+    pole = math.exp(-cycle_s / ls.lag_s) if ls.lag_s > 0 else 0.0
+    a_delay = ls.delay_cycles if cal.sensor_delay_cycles is None else cal.sensor_delay_cycles
+    a_lag = ls.lag_s if cal.sensor_lag_s is None else cal.sensor_lag_s
+    a_pole = math.exp(-cycle_s / a_lag) if a_lag > 0 else 0.0
+    return ls.delay_cycles, pole, a_delay, a_pole
+
+
+def simulate(scn: Scenario, cycles: int | None = None, gains: tuple[float, float] | None = None) -> Trace:
+    """Run the closed loop for ``cycles`` engine cycles (default: the scenario's) and return the trace."""
+    n = cycles or scn.cycles
+    sch = expand_schedule(scn, n)
+    geom = scn.engine.to_geometry()
+    cal = scn.calibrator
+    rng = np.random.default_rng(scn.seed)
+    real = scn.real_injector.to_injector()
+    model_inj = scn.model_injector.to_injector()
+    rail = scn.rail.to_rail(0.0)
+    plant = EnginePlant(geom, real, rail, scn.rail.cyl_pressure_pa, "eq5")
+    model = O2Model(geom, cal.closure)
+
+    # rail pressure seen by the real injector: independent of control, so computed for all cycles at once
+    sqrt_dp = rail.mean_sqrt_dp(sch.t0_s, sch.cycle_s, geom.n_cyl, scn.rail.cyl_pressure_pa, sch.rail_mean)
+    real_flow = real.flow_constant * sqrt_dp  # kg per s of ET, per cycle
+    dp_sensor = sch.rail_mean + scn.rail.sensor_offset_pa - cal.cyl_pressure_pa
+
+    # measured signals (what the calibrator receives): truth + bias + seeded white noise
+    def measured(signal: str, truth: np.ndarray) -> np.ndarray:
+        f = scn.fault(signal)
+        out = truth + f.bias
+        if f.noise_sigma:
+            out = out + rng.normal(0.0, f.noise_sigma, size=len(truth))
+        return out
+
+    m_p_i = measured("intake_pressure", sch.p_i)
+    m_t_i = measured("intake_temp", sch.t_i)
+    m_p_e = measured("exhaust_pressure", sch.p_e)
+    m_t_e = measured("exhaust_temp", sch.t_e)
+    m_speed = measured("speed", sch.speed_rpm)
+    fi_fault = scn.fault("intake_o2")
+    fi_noise = rng.normal(0.0, fi_fault.noise_sigma, size=n) if fi_fault.noise_sigma else np.zeros(n)
+    fi_offset = fi_fault.bias + fi_noise
+
+    # initial state: plant and model at the model's fixed point for the desired fuel
+    args0 = (sch.p_i[0], sch.t_i[0], sch.p_e[0], sch.t_e[0], sch.speed_rpm[0], sch.eta_v[0])
+    plant.initialise(*args0, sch.egr[0], sch.m_f_des[0])
+    model.f_c, model.f_e = plant.o2.f_c, plant.o2.f_e
+
+    delay, pole, a_delay, a_pole = _sensor_dynamics(scn, sch.cycle_s[0])
+    ls = scn.lambda_sensor
+    meas_sensor = SensorModel(plant.o2.f_e, delay, pole, ls.bias, ls.noise_sigma, rng)
+    model_sensor = SensorModel(model.f_e, a_delay, a_pole)
+
+    eilc = Eilc(cal.eilc_settings(gains))
+    k_on = cal.activation_cycle
+    record_errors = cal.initial_errors == "recorded"
+
+    out = {c: np.empty(n) for c in Trace.COLUMNS}
+    theta_arr, actual_arr, pred_arr, meas_arr, err_arr, learn_arr = (
+        out["theta"], out["actual_mg"], out["fe_predicted"], out["fe_measured"], out["error"], out["learning"])
+    m_f_des = sch.m_f_des.tolist()
+    p_i, t_i, p_e, t_e, spd, eta, egr = (a.tolist() for a in (sch.p_i, sch.t_i, sch.p_e, sch.t_e,
+                                                              sch.speed_rpm, sch.eta_v, sch.egr))
+    mp_i, mt_i, mp_e, mt_e, mspd = (a.tolist() for a in (m_p_i, m_t_i, m_p_e, m_t_e, m_speed))
+    fi_off = fi_offset.tolist()
+    flow, dps = real_flow.tolist(), dp_sensor.tolist()
+    model_k = model_inj.flow_constant
+    meas_out = meas_sensor.output
+    pred_out = model_sensor.clean_output
+    for k in range(n):
+        e = meas_out - pred_out  # (1)
+        learn = k >= k_on and m_f_des[k] > 0.0
+        if learn:
+            theta = eilc.step(e)  # (2)
+        else:
+            theta = eilc.step(e if record_errors else None, learn=False)
+        mf = m_f_des[k]
+        et = mf / (theta * model_k * math.sqrt(dps[k])) if mf > 0.0 else 0.0  # (3) eq 32 inverted
+        delivered = flow[k] * et
+        f_i_meas = plant.f_i + fi_off[k]
+        f_e_plant = plant.step(p_i[k], t_i[k], p_e[k], t_e[k], spd[k], eta[k], egr[k], delivered)  # (4), (5)
+        f_e_model = model.step(mp_i[k], mt_i[k], mp_e[k], mt_e[k], mspd[k], eta[k], f_i_meas, mf)
+        theta_arr[k] = theta
+        actual_arr[k] = delivered / MG
+        pred_arr[k] = pred_out
+        meas_arr[k] = meas_out
+        err_arr[k] = e
+        learn_arr[k] = learn
+        meas_out = meas_sensor.update(f_e_plant)  # (6)
+        pred_out = model_sensor.update(f_e_model)
+    return Trace(np.arange(n), sch.speed_rpm, sch.m_f_des / MG, actual_arr, theta_arr, pred_arr, meas_arr,
+                 err_arr, learn_arr)
+
+
+def expected_theta(scn: Scenario, point: int = 0, cycles: int = 1000) -> float:
+    """Mean real/model injector flow ratio over the rail oscillation at a point: the converged theta*."""
+    p = scn.points[point]
+    geom = scn.engine.to_geometry()
+    sub = scn.model_copy(update={"points": [p.model_copy(update={"cycles": 0})]})
+    sch = expand_schedule(sub, cycles)
+    rail = scn.rail.to_rail(0.0)
+    sq = rail.mean_sqrt_dp(sch.t0_s, sch.cycle_s, geom.n_cyl, scn.rail.cyl_pressure_pa, sch.rail_mean)
+    real = scn.real_injector.to_injector().flow_constant
+    model = scn.model_injector.to_injector().flow_constant
+    dps = p.rail_pressure_pa + scn.rail.sensor_offset_pa - scn.calibrator.cyl_pressure_pa
+    return float(np.mean(real * sq / (model * math.sqrt(dps))))
+
+
+def point_criterion(scn: Scenario, point: int = 0, gains: tuple[float, float] | None = None,
+                    with_region: bool = False) -> tuple[CriterionResult, dict]:
+    """Criterion (54') at an operating point, with the model's C at the desired fuel (SPEC 6.4)."""
+    p = scn.points[point]
+    cal = scn.calibrator
+    l, k = gains if gains is not None else (cal.gains if cal.gains != "auto" else (-1.2, -1.2))
+    geom = scn.engine.to_geometry()
+    m_f = p.desired_fuel_mg * MG
+    c = coefficients(gas_masses(geom, p.intake_pressure_pa, p.intake_temp_k, p.exhaust_pressure_pa,
+                                p.exhaust_temp_k, p.speed_rpm, p.volumetric_efficiency), m_f, cal.closure,
+                     geom.exhaust_events_per_step)
+    theta_star = expected_theta(scn, point)
+    gamma = m_f / theta_star
+    delay, pole, _, _ = _sensor_dynamics(scn, 120.0 / p.speed_rpm)
+    sensor = SensorDynamics(delay, pole) if (delay or pole) else None
+    res = evaluate(c, gamma, l, k, cal.lead, sensor)
+    info = {"point": point, "speed_rpm": p.speed_rpm, "gains": [l, k], "lead": cal.lead,
+            "theta_expected": theta_star, "gamma_mg": gamma / MG}
+    if with_region:
+        info["region"] = admissible_ranges(c, gamma, cal.lead, sensor)
+    return res, info
+
+
+def run_summary(scn: Scenario, trace: Trace, gains: tuple[float, float] | None = None) -> dict:
+    """The JSON summary of ``railcal simulate`` (fields named in issue 2)."""
+    s = fuel_summary(trace.desired_mg, trace.actual_mg, scn.calibrator.activation_cycle)
+    crit, info = point_criterion(scn, 0, gains)
+    s.update({
+        "scenario": scn.name,
+        "cycles": int(len(trace.cycle)),
+        "gains": info["gains"],
+        "theta_final": float(trace.theta[-1]),
+        "theta_mean_last_iteration": float(np.mean(trace.theta[-scn.calibrator.cycles_per_iteration:])),
+        "theta_expected": info["theta_expected"],
+        "criterion_max_rho": crit.max_rho,
+        "criterion_w_at_max": crit.w_at_max,
+        "criterion_inner_loop_stable": crit.inner_loop_stable,
+        "criterion_holds": crit.holds,
+    })
+    return s
