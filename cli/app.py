@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import typer
 
-from railcal.cli import criterion, simulate
+from railcal.cli import check_config, criterion, demo, ecu_sim, run, simulate
 
 app = typer.Typer(
     name="railcal",
@@ -16,6 +16,10 @@ app = typer.Typer(
 
 app.command("simulate")(simulate.command)
 app.command("criterion")(criterion.command)
+app.command("demo")(demo.command)
+app.command("run")(run.command)
+app.command("ecu-sim")(ecu_sim.command)
+app.command("check-config")(check_config.command)
 
 
 def main() -> None:  # console-script entry point

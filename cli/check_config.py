@@ -1,0 +1,47 @@
+"""``railcal check-config FILE``: validate a configuration and its DBC mapping without a bus."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from railcal.cli.common import console, guarded, write_json
+from railcal.codec.inputs import InputCodec
+from railcal.codec.outputs import OutputCodec
+from railcal.config import load_config
+
+
+@guarded
+def command(
+    config: Annotated[Path, typer.Argument(help="daemon configuration (TOML)")],
+    json_flag: Annotated[bool, typer.Option("--json", help="print the resolved mapping as JSON")] = False,
+) -> None:
+    """Exit 0 if the file, the DBC files and every signal mapping are valid; 2 with the reasons if not."""
+    cfg = load_config(config)
+    codec = InputCodec(cfg, base_dir=config.parent)
+    out = OutputCodec(cfg.output, codec.dbcs, (cfg.learning.theta_min, cfg.learning.theta_max))
+    inputs = {}
+    for name, ch in codec.channels.items():
+        spec = cfg.inputs[name]
+        msg = codec.dbcs.message(spec.message, spec.dbc)  # type: ignore[arg-type]
+        inputs[name] = {"message": msg.name, "id": f"0x{msg.frame_id:X}", "extended": msg.is_extended_frame,
+                        "signal": ch.signal, "to_si": [ch.conv.scale, ch.conv.offset], "range_si": [ch.lo, ch.hi],
+                        "timeout_ms": round(ch.timeout_s * 1000, 1), "j1939": spec.j1939}
+    for name, v in codec.fixed.items():
+        inputs[name] = {"fixed_si": v}
+    result = {"config": str(config), "valid": True, "dbc": [str(p) for p, _ in codec.dbcs.files],
+              "inputs": inputs, "kernel_filters": codec.kernel_filters(),
+              "sends": sorted(f"0x{i:X}" for i in out.ids)}
+    if json_flag:
+        write_json(result, "-")
+        return
+    console.print(f"[green]OK[/] {config}: {len(codec.channels)} mapped inputs, {len(codec.fixed)} fixed, "
+                  f"{len(result['kernel_filters'])} kernel filters, sends {', '.join(result['sends'])}")
+    for name, info in inputs.items():
+        if "fixed_si" in info:
+            console.print(f"  {name:18s} fixed {info['fixed_si']:g} (SI)")
+        else:
+            console.print(f"  {name:18s} {info['message']}.{info['signal']} ({info['id']}) "
+                          f"x{info['to_si'][0]:g}{info['to_si'][1]:+g} timeout {info['timeout_ms']:g} ms")

@@ -1,0 +1,59 @@
+"""``railcal ecu-sim``: play the ECU and engine of a scenario on a CAN bus."""
+
+from __future__ import annotations
+
+import json
+import signal
+from pathlib import Path
+from typing import Annotated, Optional
+
+import can
+import typer
+
+from railcal import logs
+from railcal.cli.common import fail, guarded, write_json
+from railcal.scenario import load_scenario
+from railcal.sim.ecu import EcuSimulator
+from railcal.sim.metrics import fuel_summary
+
+
+@guarded
+def command(
+    scenario: Annotated[str, typer.Option("--scenario", "-s")] = "paper-case1",
+    interface: Annotated[str, typer.Option(help="python-can interface")] = "socketcan",
+    channel: Annotated[str, typer.Option(help="python-can channel")] = "vcan0",
+    speed: Annotated[float, typer.Option(min=0.1, max=50, help="engine time / wall time")] = 1.0,
+    cycles: Annotated[Optional[int], typer.Option(min=1, help="stop after this many cycles")] = None,
+    theta_timeout_ms: Annotated[float, typer.Option(help="fall back to theta = 1 after this (engine time)")] = 500.0,
+    json_out: Annotated[Optional[Path], typer.Option("--json", help="write a summary at the end ('-' = stdout)")] = None,
+    csv_out: Annotated[Optional[Path], typer.Option("--csv", help="write the per-cycle ground truth")] = None,
+) -> None:
+    """Broadcast the bench DBC's frames, apply received theta, fall back to 1 when theta stops."""
+    logs.setup("info")
+    scn = load_scenario(scenario)
+    try:
+        bus = can.Bus(interface=interface, channel=channel)
+    except (can.CanError, OSError, ValueError) as exc:
+        fail(f"cannot open {interface}:{channel}: {exc}")
+    sim = EcuSimulator(scn, bus, speed=speed, theta_timeout_s=theta_timeout_ms / 1000.0)
+    signal.signal(signal.SIGTERM, lambda *_: sim.stop())
+    signal.signal(signal.SIGINT, lambda *_: sim.stop())
+    try:
+        rec = sim.run(cycles)
+    finally:
+        bus.shutdown()
+    if csv_out:
+        with open(csv_out, "w") as f:
+            f.write("cycle,rpm,desired_mg,actual_mg,theta,theta_source,fe_true\n")
+            for k in range(len(rec.actual_mg)):
+                f.write(f"{k},{rec.rpm[k]:.2f},{rec.desired_mg[k]:.6f},{rec.actual_mg[k]:.6f},{rec.theta[k]:.5f},"
+                        f"{rec.source[k]},{rec.fe_true[k]:.7f}\n")
+    if json_out and rec.actual_mg:
+        import numpy as np
+
+        act = max(1, min(scn.calibrator.activation_cycle, len(rec.actual_mg) - 1))
+        s = fuel_summary(np.array(rec.desired_mg), np.array(rec.actual_mg), act)
+        s.update({"cycles": len(rec.actual_mg), "theta_final": rec.theta[-1], "frames_tx": rec.frames_tx,
+                  "theta_rx": rec.theta_rx, "theta_rejected": rec.theta_rejected, "fallbacks": rec.fallbacks,
+                  "theta_source_final": rec.source[-1]})
+        write_json(s, json_out)

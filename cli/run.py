@@ -1,0 +1,39 @@
+"""``railcal run --config FILE``: the calibration daemon (systemd service)."""
+
+from __future__ import annotations
+
+import signal
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+from railcal import logs
+from railcal.cli.common import guarded
+from railcal.config import load_config
+from railcal.daemon.service import Daemon
+
+
+@guarded
+def command(
+    config: Annotated[Path, typer.Option("--config", "-c", help="daemon configuration (TOML)")],
+    channel: Annotated[Optional[str], typer.Option(help="override bus.channel")] = None,
+    interface: Annotated[Optional[str], typer.Option(help="override bus.interface")] = None,
+    state_dir: Annotated[Optional[Path], typer.Option(help="override state.directory")] = None,
+    max_cycles: Annotated[Optional[int], typer.Option(help="stop after this many engine cycles")] = None,
+) -> None:
+    """Read the ECU's frames, learn theta, write it back; stop cleanly on SIGTERM/SIGINT."""
+    cfg = load_config(config)
+    if channel or interface:
+        cfg.bus = cfg.bus.model_copy(update={k: v for k, v in (("channel", channel), ("interface", interface)) if v})
+    if state_dir:
+        cfg.state = cfg.state.model_copy(update={"directory": state_dir})
+    logs.setup(cfg.log.level, cfg.log.format)
+    daemon = Daemon(cfg, base_dir=config.parent)
+
+    def _stop(signum, _frame):
+        daemon.stop()
+
+    signal.signal(signal.SIGTERM, _stop)
+    signal.signal(signal.SIGINT, _stop)
+    raise typer.Exit(daemon.run(max_cycles=max_cycles))

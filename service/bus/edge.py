@@ -1,0 +1,281 @@
+"""The bus edge: open a python-can bus with kernel filters, read it continuously in its own
+thread, send with bounded retries, and reopen it with bounded backoff when it disappears.
+
+On socketcan the receive path reads the raw socket python-can set up (``recvmsg`` with
+SO_TIMESTAMPNS and SO_RXQ_OVFL), so the kernel's drop counter is known and no frame is lost
+to a slow Python reader without it being counted.
+"""
+
+from __future__ import annotations
+
+import errno
+import logging
+import queue
+import select
+import socket
+import struct
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import can
+
+from railcal.config import BusSection
+from railcal.errors import BusError
+
+log = logging.getLogger("railcal.bus")
+
+SO_RXQ_OVFL = 40
+SO_TIMESTAMPNS = 35
+CAN_EFF_FLAG = 0x80000000
+CAN_RTR_FLAG = 0x40000000
+CAN_ERR_FLAG = 0x20000000
+CAN_EFF_MASK = 0x1FFFFFFF
+CAN_ERR_CRTL = 0x00000004
+CAN_ERR_BUSOFF = 0x00000040
+CAN_ERR_RESTARTED = 0x00000100
+_FRAME = struct.Struct("=IB3x8s")
+_FDFRAME = struct.Struct("=IBB2x64s")
+_TS = struct.Struct("@ll")
+_U32 = struct.Struct("@I")
+_ANC = socket.CMSG_SPACE(_TS.size) + socket.CMSG_SPACE(_U32.size)
+
+BUS_LOST = "bus-lost"
+BUS_BACK = "bus-back"
+
+
+@dataclass
+class BusStats:
+    rx: int = 0
+    tx: int = 0
+    tx_retries: int = 0
+    tx_failed: int = 0
+    tx_bus_down: int = 0
+    kernel_drops: int = 0
+    error_frames: int = 0
+    bus_off: int = 0
+    error_passive: int = 0
+    restarted: int = 0
+    reopens: int = 0
+    lost: int = 0
+
+
+def describe_error_frame(msg: can.Message) -> list[str]:
+    """Names of the conditions an SocketCAN error frame reports (linux/can/error.h)."""
+    cls = msg.arbitration_id
+    out = []
+    if cls & CAN_ERR_BUSOFF:
+        out.append("bus_off")
+    if cls & CAN_ERR_RESTARTED:
+        out.append("controller_restarted")
+    if cls & CAN_ERR_CRTL and len(msg.data) > 1:
+        d1 = msg.data[1]
+        if d1 & 0x30:
+            out.append("error_passive")
+        if d1 & 0x0C:
+            out.append("error_warning")
+        if d1 & 0x03:
+            out.append("controller_overflow")
+    return out or [f"error_class_0x{cls:x}"]
+
+
+class BusEdge:
+    """One CAN bus, opened from :class:`BusSection`.
+
+    :param cfg: bus settings.
+    :param can_filters: python-can filters (kernel filters on socketcan).
+    :param factory: builds the bus (default ``can.Bus``); tests pass their own.
+    """
+
+    def __init__(self, cfg: BusSection, can_filters: list[dict] | None = None,
+                 factory: Callable[..., can.BusABC] | None = None) -> None:
+        self.cfg = cfg
+        self.filters = can_filters if cfg.kernel_filters else None
+        self.factory = factory or can.Bus
+        self.bus: can.BusABC | None = None
+        self._sock: socket.socket | None = None
+        self._lock = threading.Lock()
+        self.stats = BusStats()
+        self._ovfl_last = 0
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.up = threading.Event()
+
+    # -- open / close --------------------------------------------------------------------------------
+    def open(self) -> None:
+        """Open the bus. :raises BusError: the interface does not exist or cannot be opened."""
+        c = self.cfg
+        kwargs: dict = {"interface": c.interface, "channel": c.channel, "can_filters": self.filters}
+        if c.interface not in ("socketcan", "virtual") and c.bitrate:
+            kwargs["bitrate"] = c.bitrate
+        if c.fd:
+            kwargs["fd"] = True
+        if c.interface == "socketcan":
+            self._check_link_up()
+        try:
+            bus = self.factory(**kwargs)
+        except (can.CanError, OSError, ValueError) as exc:
+            raise BusError(f"cannot open {c.interface}:{c.channel}: {exc}") from exc
+        sock = getattr(bus, "socket", None) if c.interface == "socketcan" else None
+        if sock is not None:
+            try:
+                if c.receive_buffer_bytes:
+                    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, c.receive_buffer_bytes)
+                sock.setsockopt(socket.SOL_SOCKET, SO_RXQ_OVFL, 1)
+            except OSError as exc:
+                bus.shutdown()
+                raise BusError(f"{c.channel}: socket options SO_RCVBUF/SO_RXQ_OVFL refused: {exc}") from exc
+        with self._lock:
+            self.bus, self._sock, self._ovfl_last = bus, sock, 0
+        self.up.set()
+        log.info("bus open", extra={"interface": c.interface, "channel": c.channel,
+                                    "filters": len(self.filters or [])})
+
+    def _check_link_up(self) -> None:
+        flags = Path(f"/sys/class/net/{self.cfg.channel}/flags")
+        try:
+            if not int(flags.read_text(), 16) & 0x1:  # IFF_UP
+                raise BusError(f"{self.cfg.channel}: interface is down")
+        except FileNotFoundError:
+            raise BusError(f"{self.cfg.channel}: no such network interface") from None
+        except ValueError:
+            pass
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._thread is not None and self._thread is not threading.current_thread():
+            self._thread.join(timeout=2.0)
+        self._shutdown_bus()
+
+    def _shutdown_bus(self) -> None:
+        with self._lock:
+            bus, self.bus, self._sock = self.bus, None, None
+        self.up.clear()
+        if bus is not None:
+            try:
+                bus.shutdown()
+            except Exception:  # noqa: BLE001 - a dying bus may fail in many ways; nothing to save
+                pass
+
+    # -- receive ---------------------------------------------------------------------------------------
+    def recv(self, timeout: float) -> can.Message | None:
+        """One frame or None on timeout. :raises BusError: the bus went away."""
+        bus, sock = self.bus, self._sock
+        if bus is None:
+            raise BusError("bus is not open")
+        try:
+            msg = self._recv_raw(sock, timeout) if sock is not None else bus.recv(timeout)
+        except (can.CanError, OSError) as exc:
+            raise BusError(f"receive failed: {exc}") from exc
+        if msg is not None:
+            self.stats.rx += 1
+            if msg.is_error_frame:
+                self._error_frame(msg)
+        return msg
+
+    def _recv_raw(self, sock: socket.socket, timeout: float) -> can.Message | None:
+        r, _, _ = select.select([sock], [], [], timeout)
+        if not r:
+            return None
+        cf, anc, _flags, addr = sock.recvmsg(72, _ANC)
+        ts = None
+        for level, typ, data in anc:
+            if level == socket.SOL_SOCKET and typ == SO_TIMESTAMPNS:
+                sec, ns = _TS.unpack_from(data)
+                ts = sec + ns * 1e-9
+            elif level == socket.SOL_SOCKET and typ == SO_RXQ_OVFL:
+                total = _U32.unpack_from(data)[0]
+                if total != self._ovfl_last:
+                    self.stats.kernel_drops += (total - self._ovfl_last) & 0xFFFFFFFF
+                    self._ovfl_last = total
+        if len(cf) == 72:
+            can_id, length, fdflags, data = _FDFRAME.unpack(cf)
+            is_fd = True
+        else:
+            can_id, length, data = _FRAME.unpack(cf)
+            is_fd = False
+        return can.Message(
+            timestamp=ts if ts is not None else time.time(),
+            arbitration_id=can_id & CAN_EFF_MASK,
+            is_extended_id=bool(can_id & CAN_EFF_FLAG),
+            is_remote_frame=bool(can_id & CAN_RTR_FLAG),
+            is_error_frame=bool(can_id & CAN_ERR_FLAG),
+            is_fd=is_fd,
+            dlc=length,
+            data=data[:length],
+            channel=self.cfg.channel,
+            check=False,
+        )
+
+    def _error_frame(self, msg: can.Message) -> None:
+        self.stats.error_frames += 1
+        what = describe_error_frame(msg)
+        self.stats.bus_off += "bus_off" in what
+        self.stats.error_passive += "error_passive" in what
+        self.stats.restarted += "controller_restarted" in what
+        log.warning("CAN error frame", extra={"conditions": ",".join(what), "data": msg.data.hex()})
+
+    # -- send ----------------------------------------------------------------------------------------
+    def send(self, msg: can.Message) -> bool:
+        """Send with up to ``send_retries`` retries on a full transmit queue (ENOBUFS), backing off
+        1, 2, 4 ... ms. Returns False (counted) if the frame could not be sent."""
+        delay = 0.001
+        for attempt in range(self.cfg.send_retries + 1):
+            bus = self.bus
+            if bus is None:
+                self.stats.tx_bus_down += 1
+                return False
+            try:
+                bus.send(msg)
+                self.stats.tx += 1
+                return True
+            except (can.CanError, OSError) as exc:
+                code = getattr(exc, "error_code", None) or getattr(exc, "errno", None)
+                if code == errno.ENOBUFS and attempt < self.cfg.send_retries:
+                    self.stats.tx_retries += 1
+                    time.sleep(delay)
+                    delay = min(delay * 2, 0.05)
+                    continue
+                self.stats.tx_failed += 1
+                if code in (errno.ENETDOWN, errno.ENODEV, errno.ENXIO, errno.EBADF):
+                    log.warning("send failed: bus down", extra={"error": str(exc)})
+                else:
+                    log.warning("send failed", extra={"error": str(exc), "id": f"{msg.arbitration_id:X}"})
+                return False
+        return False
+
+    # -- reader thread -------------------------------------------------------------------------------
+    def start_reader(self, out: "queue.SimpleQueue") -> None:
+        """Read continuously into ``out`` (frames, plus BUS_LOST/BUS_BACK markers)."""
+        self._thread = threading.Thread(target=self._reader, args=(out,), name="railcal-rx", daemon=True)
+        self._thread.start()
+
+    def _reader(self, out: "queue.SimpleQueue") -> None:
+        lo, hi = self.cfg.reopen_backoff_s
+        while not self._stop.is_set():
+            try:
+                msg = self.recv(0.2)
+            except BusError as exc:
+                if self._stop.is_set():
+                    return
+                self.stats.lost += 1
+                log.error("bus lost", extra={"error": str(exc)})
+                out.put(BUS_LOST)
+                self._shutdown_bus()
+                delay = lo
+                while not self._stop.is_set():
+                    self._stop.wait(delay)
+                    try:
+                        self.open()
+                        self.stats.reopens += 1
+                        log.info("bus reopened", extra={"after_s": round(delay, 3)})
+                        out.put(BUS_BACK)
+                        break
+                    except BusError as exc2:
+                        log.warning("bus reopen failed", extra={"error": str(exc2), "retry_in_s": min(delay * 2, hi)})
+                        delay = min(delay * 2, hi)
+                continue
+            if msg is not None:
+                out.put(msg)

@@ -1,0 +1,219 @@
+"""The daemon's configuration: one validated pydantic model loaded from TOML.
+
+Unknown keys are errors; every error names the dotted key and the reason. Each layer receives only
+its own section (``bus`` for the bus edge, ``inputs``/``output`` for the codec, ...).
+"""
+
+from __future__ import annotations
+
+import math
+from importlib import resources
+from pathlib import Path
+from typing import Literal
+
+from pydantic import Field, field_validator, model_validator
+
+from railcal.codec.units import to_si
+from railcal.errors import ConfigError
+from railcal.settings import EngineSection, InjectorSection, LearningSection, Strict, load_toml_model
+
+# logical input -> (dimension, required, plausible SI range, max plausible rate of change per s)
+INPUTS: dict[str, tuple[str, bool, tuple[float, float], float | None]] = {
+    "engine_speed": ("speed", True, (300.0, 6000.0), 6000.0),
+    "fuel_desired": ("mass", True, (0.0, 300e-6), None),
+    "exhaust_o2": ("ratio", True, (0.0, 0.2330), None),
+    "intake_pressure": ("pressure", True, (3e4, 6e5), 2e6),
+    "intake_temp": ("temperature", True, (230.0, 430.0), 200.0),
+    "exhaust_pressure": ("pressure", True, (3e4, 8e5), 4e6),
+    "exhaust_temp": ("temperature", True, (270.0, 1400.0), 2000.0),
+    "intake_o2": ("ratio", True, (0.05, 0.2330), None),
+    "rail_pressure": ("pressure", False, (1e6, 3.5e8), None),
+    "cycle_counter": ("count", False, (0.0, math.inf), None),
+    "lambda_state": ("count", False, (0.0, math.inf), None),
+    "learn_enable": ("count", False, (0.0, math.inf), None),
+}
+"""Logical inputs of the calibrator. ``exhaust_o2`` is checked after conversion to a mass fraction.
+Required inputs may be a bus signal or a fixed value (exhaust p/T and intake O2 often are)."""
+
+BUILTIN_PREFIX = "builtin:"
+
+
+class InputSpec(Strict):
+    """Where a logical input comes from: a DBC signal, or a fixed value (``value``)."""
+
+    message: str | None = Field(None, description="DBC message name")
+    signal: str | None = Field(None, description="DBC signal name")
+    dbc: str | None = Field(None, description="which DBC file, if several define the message")
+    unit: str | None = Field(None, description="unit of the decoded value; default: the DBC's unit")
+    quantity: Literal["lambda", "o2_mass_fraction", "o2_mole_fraction"] | None = Field(
+        None, description="exhaust_o2 only: what the signal measures")
+    relative: bool = Field(False, description="gauge pressure: ambient_pa is added")
+    ambient_pa: float = Field(101325.0, gt=5e4, lt=1.2e5)
+    value: float | None = Field(None, description="fixed value (in `unit`, default SI) when there is no signal")
+    timeout_ms: float | None = Field(None, gt=0, le=60000, description="stale after this; default 5 x the DBC cycle time")
+    min: float | None = Field(None, description="plausibility lower bound, in SI")
+    max: float | None = Field(None, description="plausibility upper bound, in SI")
+    max_rate_per_s: float | None = Field(None, gt=0, description="largest plausible change per second, in SI")
+    ready_values: list[int] = Field([2], description="lambda_state only: values meaning 'sensor ready'")
+    enable_values: list[int] = Field([1], description="learn_enable only: values meaning 'learning allowed'")
+    j1939: bool = Field(False, description="match the message by J1939 PGN, any source address")
+
+    @model_validator(mode="after")
+    def _source(self) -> "InputSpec":
+        mapped = self.message is not None or self.signal is not None
+        if mapped and (self.message is None or self.signal is None):
+            raise ValueError("give both message and signal")
+        if mapped == (self.value is not None):
+            raise ValueError("give either message+signal or a fixed value, not both or neither")
+        if self.value is not None and not math.isfinite(self.value):
+            raise ValueError("value must be finite")
+        return self
+
+
+class BusSection(Strict):
+    """python-can bus (``can.Bus(interface=..., channel=...)``)."""
+
+    interface: str = "socketcan"
+    channel: str = "can0"
+    bitrate: int | None = Field(500000, gt=0, le=8_000_000)
+    fd: bool = False
+    receive_buffer_bytes: int = Field(4 * 1024 * 1024, ge=0, description="SO_RCVBUF request (socketcan)")
+    kernel_filters: bool = True
+    send_retries: int = Field(5, ge=0, le=100)
+    reopen_backoff_s: tuple[float, float] = (0.2, 5.0)
+
+
+class OutputSection(Strict):
+    """What railcal writes: theta and status frames."""
+
+    theta_message: str = "RC_Theta"
+    theta_signal: str = "Theta"
+    cell_signal: str | None = "Cell"
+    valid_signal: str | None = "ThetaValid"
+    status_message: str | None = "RC_Status"
+    theta_period_ms: float = Field(100.0, gt=0, le=1000, description="theta is sent every cycle and at least this often")
+    status_period_ms: float = Field(100.0, gt=0, le=10000)
+    data_ids: dict[str, int] = Field({}, description="E2E data ID per message name; default: the frame ID")
+
+
+class CycleSection(Strict):
+    """How engine cycles are delimited."""
+
+    source: Literal["counter", "speed"] = "counter"
+
+
+class ModelSection(Strict):
+    """Calibration data of the O2 model that is not a bus signal."""
+
+    volumetric_efficiency: float = Field(0.92, gt=0, le=1)
+    sensor_delay_cycles: int = Field(0, ge=0, le=50, description="lambda transport delay put into the prediction")
+    sensor_lag_s: float = Field(0.0, ge=0, le=5, description="lambda first-order lag put into the prediction")
+
+
+class GuardSection(Strict):
+    """Conditions under which learning runs (otherwise theta is held)."""
+
+    activation_cycles: int = Field(110, ge=0, description="valid cycles after start before learning")
+    resume_cycles: int = Field(10, ge=0, description="valid cycles after a freeze before learning resumes")
+    steady_window: int = Field(10, ge=1, le=1000, description="cycles over which steadiness is judged")
+    speed_band_rpm: float = Field(50.0, gt=0)
+    fuel_band_mg: float = Field(1.0, gt=0)
+    lambda_min: float = Field(1.15, ge=1.0, description="learning needs a lean mixture")
+    fuel_min_mg: float = Field(1.0, ge=0, description="below this: fuel cut-off, no learning")
+
+
+class CellsSection(Strict):
+    """Operating-point cells, each with its own learned theta (one cell by default)."""
+
+    speed_edges_rpm: list[float] = []
+    fuel_edges_mg: list[float] = []
+
+    @field_validator("speed_edges_rpm", "fuel_edges_mg")
+    @classmethod
+    def _sorted(cls, v: list[float]) -> list[float]:
+        if any(b <= a for a, b in zip(v, v[1:])):
+            raise ValueError("edges must be strictly increasing")
+        return v
+
+    @property
+    def count(self) -> int:
+        return (len(self.speed_edges_rpm) + 1) * (len(self.fuel_edges_mg) + 1)
+
+
+class StateSection(Strict):
+    directory: Path = Path("/var/lib/railcal")
+    save_every_iterations: int = Field(1, ge=1)
+
+
+class LogSection(Strict):
+    level: Literal["debug", "info", "warning", "error"] = "info"
+    format: Literal["logfmt", "json"] = "logfmt"
+    cycle_every: int = Field(100, ge=0, description="log a cycle summary every N cycles (0 = never)")
+
+
+class DaemonConfig(Strict):
+    """``railcal run --config FILE``."""
+
+    bus: BusSection = BusSection()
+    dbc: list[str] = Field([BUILTIN_PREFIX + "railcal.dbc"], min_length=1)
+    inputs: dict[str, InputSpec]
+    output: OutputSection = OutputSection()
+    cycle: CycleSection = CycleSection()
+    engine: EngineSection = EngineSection()
+    injector: InjectorSection | None = None
+    model: ModelSection = ModelSection()
+    learning: LearningSection = LearningSection()
+    guard: GuardSection = GuardSection()
+    cells: CellsSection = CellsSection()
+    state: StateSection = StateSection()
+    log: LogSection = LogSection()
+
+    @field_validator("inputs")
+    @classmethod
+    def _inputs(cls, v: dict[str, InputSpec]) -> dict[str, InputSpec]:
+        unknown = sorted(set(v) - set(INPUTS))
+        if unknown:
+            raise ValueError(f"unknown input(s) {unknown}; known: {sorted(INPUTS)}")
+        missing = sorted(k for k, (_, req, _, _) in INPUTS.items() if req and k not in v)
+        if missing:
+            raise ValueError(f"required input(s) missing: {missing}")
+        for name, spec in v.items():
+            dim = INPUTS[name][0]
+            if spec.quantity is not None and name != "exhaust_o2":
+                raise ValueError(f"{name}: 'quantity' only applies to exhaust_o2")
+            if spec.unit is not None:
+                try:
+                    to_si(spec.unit, dim, spec.relative, spec.ambient_pa)
+                except ConfigError as exc:
+                    raise ValueError(f"{name}.unit: {exc}") from None
+        if v["exhaust_o2"].quantity is None:
+            raise ValueError("exhaust_o2.quantity is required: 'lambda', 'o2_mass_fraction' or 'o2_mole_fraction'")
+        return v
+
+    @model_validator(mode="after")
+    def _cycle(self) -> "DaemonConfig":
+        if self.cycle.source == "counter" and "cycle_counter" not in self.inputs:
+            raise ValueError("cycle.source = 'counter' needs an inputs.cycle_counter mapping (or use 'speed')")
+        if self.learning.gains == "auto" and self.injector is None:
+            raise ValueError("learning.gains = 'auto' needs the [injector] model data (for gamma)")
+        return self
+
+    def dbc_paths(self, base: Path | None = None) -> list[Path]:
+        """Resolve ``builtin:NAME`` to the shipped DBC and relative paths against ``base``."""
+        out = []
+        for item in self.dbc:
+            if item.startswith(BUILTIN_PREFIX):
+                res = resources.files("railcal.dbc") / item[len(BUILTIN_PREFIX):]
+                out.append(Path(str(res)))
+            else:
+                p = Path(item)
+                out.append(p if p.is_absolute() or base is None else base / p)
+        return out
+
+
+def load_config(path: str | Path) -> DaemonConfig:
+    """Load and validate a daemon configuration file.
+
+    :raises ConfigError: with one ``file: key: reason`` line per problem.
+    """
+    return load_toml_model(DaemonConfig, path)

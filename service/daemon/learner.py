@@ -1,0 +1,180 @@
+"""Per-cycle calibration: O2-model prediction, error against the lambda sensor, EILC per cell.
+
+One call per engine cycle (:meth:`Learner.cycle`), in the order of SPEC section 5:
+e(k) = F_e,meas(k) - F^_e(k); theta(k) from the cell's EILC (or held); then the model advances
+with the desired fuel and the measured signals to give F^_e(k+1).
+"""
+
+from __future__ import annotations
+
+import bisect
+import math
+from dataclasses import dataclass
+
+from railcal.config import DaemonConfig
+from railcal.daemon.assembler import CycleSample
+from railcal.daemon.guard import Freeze, SteadyDetector, WarmUp
+from railcal.errors import ModelInputError
+from railcal.numerics.eilc import Eilc
+from railcal.numerics.o2model import O2Model, lambda_to_o2
+from railcal.numerics.plant import SensorModel
+
+MODEL_INPUTS = ("intake_pressure", "intake_temp", "exhaust_pressure", "exhaust_temp", "engine_speed",
+                "intake_o2", "fuel_desired")
+DEFAULTS = {"exhaust_pressure": None, "exhaust_temp": None, "intake_o2": None}
+
+
+@dataclass(slots=True)
+class CycleResult:
+    """What one cycle produced (for the status frame, logs, records)."""
+
+    index: int
+    theta: float
+    cell: int
+    learning: bool
+    freeze: int
+    error: float | None
+    fe_predicted: float | None
+    fe_measured: float | None
+    iteration: int
+    model_valid: bool
+
+
+class Learner:
+    """The calibrator's state: O2 model, prediction sensor model, one EILC per cell, guards.
+
+    :param cfg: the daemon configuration.
+    :param patterns: restored dtheta patterns per cell (oldest first), from the state store.
+    """
+
+    def __init__(self, cfg: DaemonConfig, patterns: dict[int, list[float]] | None = None,
+                 gains: tuple[float, float] | None = None) -> None:
+        self.cfg = cfg
+        self.geom = cfg.engine.to_geometry()
+        self.model = O2Model(self.geom, cfg.learning.closure)
+        self.eta_v = cfg.model.volumetric_efficiency
+        self.settings = cfg.learning.eilc_settings(gains)
+        self.cells: dict[int, Eilc] = {}
+        for cell, pat in (patterns or {}).items():
+            e = Eilc(self.settings)
+            e.load_pattern(pat)
+            self.cells[cell] = e
+        self.cell = 0
+        self.steady = SteadyDetector(cfg.guard)
+        self.warmup = WarmUp(cfg.guard)
+        self.fe_min = lambda_to_o2(cfg.guard.lambda_min)
+        self.model_valid = False
+        self.pred: SensorModel | None = None
+        self.model_rejections = 0
+        self.last_model_error: str | None = None
+        self.external_freeze = 0
+        self.cycles = 0
+        self.last: CycleResult | None = None
+
+    # -- cells -------------------------------------------------------------------------------------
+    def cell_of(self, speed_rpm: float, fuel_kg: float) -> int:
+        c = self.cfg.cells
+        i = bisect.bisect_right(c.speed_edges_rpm, speed_rpm)
+        j = bisect.bisect_right(c.fuel_edges_mg, fuel_kg * 1e6)
+        return i * (len(c.fuel_edges_mg) + 1) + j
+
+    def eilc(self, cell: int) -> Eilc:
+        e = self.cells.get(cell)
+        if e is None:
+            e = self.cells[cell] = Eilc(self.settings)
+        return e
+
+    def patterns(self) -> dict[int, list[float]]:
+        return {c: e.pattern() for c, e in self.cells.items()}
+
+    @property
+    def theta(self) -> float:
+        """theta currently in force (held value when frozen; 1.0 before anything was learned)."""
+        return self.last.theta if self.last else self.eilc(self.cell).theta
+
+    # -- per cycle ---------------------------------------------------------------------------------
+    def cycle(self, s: CycleSample, trusted: bool = True) -> CycleResult:
+        """Process one engine cycle sample; never raises for bad data (it freezes instead)."""
+        v = s.values
+        freeze = self.external_freeze
+        used_stale = s.stale & set(MODEL_INPUTS + ("exhaust_o2",))
+        if used_stale:
+            freeze |= Freeze.STALE
+        if not trusted:
+            freeze |= Freeze.IMPLAUSIBLE
+        if "lambda_state" in v and int(v["lambda_state"]) not in self.cfg.inputs["lambda_state"].ready_values:
+            freeze |= Freeze.LAMBDA_NOT_READY
+        if "lambda_state" in s.stale:
+            freeze |= Freeze.LAMBDA_NOT_READY
+        if "learn_enable" in self.cfg.inputs and (
+            "learn_enable" in s.stale or "learn_enable" not in v
+            or int(v["learn_enable"]) not in self.cfg.inputs["learn_enable"].enable_values
+        ):
+            freeze |= Freeze.DISABLED
+        speed = v.get("engine_speed")
+        fuel = v.get("fuel_desired")
+        fe_meas = v.get("exhaust_o2") if "exhaust_o2" not in s.stale else None
+        if speed is None or fuel is None:
+            freeze |= Freeze.STALE
+        else:
+            if not self.steady.update(speed, fuel):
+                freeze |= Freeze.NOT_STEADY
+            if fuel * 1e6 < self.cfg.guard.fuel_min_mg:
+                freeze |= Freeze.RICH_OR_CUT
+        if fe_meas is not None and fe_meas < self.fe_min:
+            freeze |= Freeze.RICH_OR_CUT
+        if s.missed_cycles:
+            freeze |= Freeze.STALE  # a gap in the cycle sequence breaks the iteration alignment
+
+        # error against the prediction made last cycle
+        error = None
+        pred = self.pred.clean_output if (self.pred is not None and self.model_valid) else None
+        if pred is not None and fe_meas is not None and not (freeze & Freeze.STALE):
+            error = fe_meas - pred
+        if error is None:
+            freeze |= Freeze.STALE if not freeze else 0
+
+        # cell
+        if speed is not None and fuel is not None:
+            cell = self.cell_of(speed, fuel)
+            if cell != self.cell:
+                self.eilc(cell).load_pattern(self.eilc(cell).pattern())  # clear stale errors of that cell
+                self.cell = cell
+                self.steady.reset()
+                freeze |= Freeze.NOT_STEADY
+        eilc = self.eilc(self.cell)
+        learn = self.warmup.update(freeze == 0)
+        theta = eilc.step(error, learn=learn)
+
+        # advance the model for the next cycle
+        self._advance(s, used_stale)
+        self.cycles += 1
+        res = CycleResult(s.index, theta, self.cell, learn, int(freeze), error, pred, fe_meas,
+                          eilc.updates // self.settings.cycles_per_iteration, self.model_valid)
+        self.last = res
+        return res
+
+    def _advance(self, s: CycleSample, stale: set[str] | frozenset[str]) -> None:
+        v = s.values
+        if stale or any(k not in v for k in MODEL_INPUTS):
+            self.model_valid = False
+            return
+        args = (v["intake_pressure"], v["intake_temp"], v["exhaust_pressure"], v["exhaust_temp"],
+                v["engine_speed"], self.eta_v)
+        f_i, m_f = v["intake_o2"], v["fuel_desired"]
+        try:
+            if not self.model_valid:
+                # (re)start at the steady state of these inputs: the engine is assumed steady
+                self.model.reset_to_fixed_point(*args, f_i, m_f)
+                if not (0.0 <= self.model.f_e <= 1.0 and math.isfinite(self.model.f_c)):
+                    raise ModelInputError("F_e", self.model.f_e, "fixed point outside [0, 1]")
+                m = self.cfg.model
+                pole = math.exp(-(120.0 / args[4]) / m.sensor_lag_s) if m.sensor_lag_s > 0 else 0.0
+                self.pred = SensorModel(self.model.f_e, m.sensor_delay_cycles, pole)
+            f_e = self.model.step(*args, f_i, m_f)
+            self.pred.update(f_e)  # type: ignore[union-attr]
+            self.model_valid = True
+        except ModelInputError as exc:
+            self.model_valid = False
+            self.model_rejections += 1
+            self.last_model_error = str(exc)

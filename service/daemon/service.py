@@ -1,0 +1,306 @@
+"""The calibration daemon: bus edge -> codec -> cycle assembler -> learner -> theta frames.
+
+One reader thread drains the bus into a queue; the loop thread decodes, assembles cycles, runs
+the learner and sends. Theta goes out once per engine cycle and at least every
+``output.theta_period_ms``; status every ``output.status_period_ms``. State is saved on iteration
+boundaries and on shutdown.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import can
+
+from railcal.bus.edge import BUS_BACK, BUS_LOST, BusEdge
+from railcal.codec.inputs import InputCodec
+from railcal.codec.outputs import OutputCodec
+from railcal.config import DaemonConfig
+from railcal.daemon.assembler import CycleAssembler, CycleSample
+from railcal.daemon.guard import Freeze
+from railcal.daemon.learner import CycleResult, Learner
+from railcal.daemon.notify import Notifier
+from railcal.daemon.state import LearnedState, StateStore
+from railcal.errors import BusError, StateError
+
+log = logging.getLogger("railcal.daemon")
+
+LEARN_STATE = {"init": 0, "learning": 1, "frozen": 2, "fault": 3, "disabled": 4}
+FAULT_E2E, FAULT_TIMEOUT, FAULT_THETA_LIMIT, FAULT_TX = 0x02, 0x04, 0x08, 0x40
+
+
+@dataclass
+class DaemonStats:
+    cycles: int = 0
+    learning_cycles: int = 0
+    theta_frames: int = 0
+    status_frames: int = 0
+    state_saves: int = 0
+    state_save_failures: int = 0
+    freeze_counts: dict[str, int] = field(default_factory=dict)
+
+
+class Daemon:
+    """``railcal run``.
+
+    :param cfg: validated configuration.
+    :param base_dir: where relative DBC paths are resolved (the config file's directory).
+    :param bus_factory: builds the python-can bus (tests and the demo pass a virtual bus).
+    :param on_cycle: called with each :class:`CycleResult` and its sample (recording, display).
+    """
+
+    def __init__(self, cfg: DaemonConfig, base_dir: Path | None = None,
+                 bus_factory: Callable[..., can.BusABC] | None = None,
+                 on_cycle: Callable[[CycleResult, CycleSample], None] | None = None,
+                 notifier: Notifier | None = None) -> None:
+        self.cfg = cfg
+        self.codec = InputCodec(cfg, base_dir)
+        lc = cfg.learning
+        self.out = OutputCodec(cfg.output, self.codec.dbcs, (lc.theta_min, lc.theta_max))
+        self.store = StateStore(cfg.state.directory)
+        report = self.store.load()
+        for p in report.problems:
+            log.error("state file invalid", extra={"problem": p})
+        patterns: dict[int, list[float]] = {}
+        self.seq = 0
+        if report.state is not None:
+            if report.state.cycles_per_iteration == lc.cycles_per_iteration:
+                patterns = report.state.cells
+                log.info("state restored", extra={"file": report.used, "seq": report.state.seq,
+                                                  "cells": len(patterns)})
+            else:
+                log.error("state ignored: cycles_per_iteration changed",
+                          extra={"stored": report.state.cycles_per_iteration, "configured": lc.cycles_per_iteration})
+            self.seq = report.state.seq
+        elif not report.problems:
+            log.info("no learned state yet", extra={"dir": str(cfg.state.directory)})
+        self.restored = report
+        self.learner = Learner(cfg, patterns)
+        self.assembler = CycleAssembler({n: c.timeout_s for n, c in self.codec.channels.items()},
+                                        self.codec.fixed, cfg.cycle.source)
+        self.edge = BusEdge(cfg.bus, self.codec.kernel_filters(), bus_factory)
+        self.on_cycle = on_cycle
+        self.notifier = notifier or Notifier()
+        self.stats = DaemonStats()
+        self.q: queue.SimpleQueue = queue.SimpleQueue()
+        self.stop_event = threading.Event()
+        self.bus_down = False
+        self.last_result: CycleResult | None = None
+        self._last_saved_iteration = -1
+        self._protected_used = self._protected_messages()
+
+    def _protected_messages(self) -> list[str]:
+        names = []
+        for d in self.codec._all():
+            if d.e2e_sm is not None:
+                names.append(d.message.name)
+        return names
+
+    # -- main loop ---------------------------------------------------------------------------------
+    def stop(self) -> None:
+        self.stop_event.set()
+
+    def run(self, max_cycles: int | None = None, max_seconds: float | None = None) -> int:
+        """Run until :meth:`stop` (SIGTERM), ``max_cycles`` cycles or ``max_seconds``; returns 0."""
+        self._open_with_retry()
+        if self.stop_event.is_set():
+            return 0
+        self.edge.start_reader(self.q)
+        status_period = self.cfg.output.status_period_ms / 1000.0
+        t_end = time.monotonic() + max_seconds if max_seconds else None
+        self._next_theta = next_status = time.monotonic()
+        try:
+            while not self.stop_event.is_set():
+                now_m = time.monotonic()
+                if t_end is not None and now_m >= t_end:
+                    break
+                wait = max(0.0, min(self._next_theta, next_status) - now_m)
+                try:
+                    item = self.q.get(timeout=min(wait, 0.05))
+                except queue.Empty:
+                    item = None
+                if item is BUS_LOST:
+                    self._bus_lost()
+                elif item is BUS_BACK:
+                    self._bus_back()
+                elif item is not None:
+                    self._frame(item)
+                    if max_cycles is not None and self.stats.cycles >= max_cycles:
+                        break
+                sample = self.assembler.tick(time.time())
+                if sample is not None:
+                    self._cycle(sample)
+                now_m = time.monotonic()
+                if now_m >= self._next_theta:
+                    self._send_theta()
+                if now_m >= next_status:
+                    self._send_status()
+                    next_status = now_m + status_period
+                    self.notifier.status(self.status_text())
+                self.notifier.watchdog(now_m)
+        finally:
+            self.shutdown()
+        return 0
+
+    def _open_with_retry(self) -> None:
+        lo, hi = self.cfg.bus.reopen_backoff_s
+        delay = lo
+        while not self.stop_event.is_set():
+            try:
+                self.edge.open()
+                return
+            except BusError as exc:
+                log.error("cannot open bus", extra={"error": str(exc), "retry_in_s": delay})
+                self.stop_event.wait(delay)
+                delay = min(delay * 2, hi)
+
+    def _frame(self, msg: can.Message) -> None:
+        for ch, value in self.codec.decode(msg):
+            sample = self.assembler.update(ch.name, value, msg.timestamp)
+            if sample is not None:
+                self._cycle(sample)
+
+    def _trusted(self) -> bool:
+        if not self._protected_used:
+            return True
+        t = self.codec.e2e_trusted()
+        return all(t.get(n, False) for n in self._protected_used)
+
+    def _cycle(self, sample: CycleSample) -> None:
+        res = self.learner.cycle(sample, self._trusted())
+        self.last_result = res
+        st = self.stats
+        st.cycles += 1
+        st.learning_cycles += res.learning
+        for name in Freeze.describe(res.freeze):
+            st.freeze_counts[name] = st.freeze_counts.get(name, 0) + 1
+        self._send_theta()
+        if not self.notifier.ready_sent and res.model_valid:
+            self.notifier.ready(self.status_text())
+        every = self.cfg.state.save_every_iterations
+        if res.iteration != self._last_saved_iteration and res.iteration % every == 0 and res.learning:
+            self.save_state()
+            self._last_saved_iteration = res.iteration
+        n = self.cfg.log.cycle_every
+        if n and st.cycles % n == 0:
+            log.info("cycle", extra={"cycle": res.index, "theta": round(res.theta, 5), "cell": res.cell,
+                                     "learning": res.learning, "freeze": ",".join(Freeze.describe(res.freeze)) or "-",
+                                     "error": None if res.error is None else round(res.error, 6),
+                                     "iteration": res.iteration, "rejected": self.codec.rejections.total})
+        if self.on_cycle is not None:
+            self.on_cycle(res, sample)
+
+    def _bus_lost(self) -> None:
+        self.bus_down = True
+        self.learner.external_freeze |= Freeze.BUS
+        self.assembler.forget()
+        log.warning("learning frozen: bus lost")
+
+    def _bus_back(self) -> None:
+        self.bus_down = False
+        self.learner.external_freeze &= ~Freeze.BUS
+        log.info("bus back; learning resumes after the warm-up")
+
+    # -- output ------------------------------------------------------------------------------------
+    def _send_theta(self) -> None:
+        """Send theta now; the next periodic send is one theta period later."""
+        self._next_theta = time.monotonic() + self.cfg.output.theta_period_ms / 1000.0
+        if self.bus_down:
+            return
+        frame = self.out.theta_frame(self.learner.theta, self.learner.cell, True)
+        if self.edge.send(frame):
+            self.stats.theta_frames += 1
+
+    def learn_state(self) -> str:
+        r = self.last_result
+        if r is None:
+            return "init"
+        if r.learning:
+            return "learning"
+        if r.freeze & Freeze.DISABLED:
+            return "disabled"
+        if not self.learner.warmup.has_learned and r.freeze == 0:
+            return "init"
+        return "frozen"
+
+    def fault_bits(self) -> int:
+        bits = 0
+        if self._protected_used and not self._trusted():
+            bits |= FAULT_E2E
+        r = self.last_result
+        if r is not None and r.freeze & Freeze.STALE:
+            bits |= FAULT_TIMEOUT
+        lc = self.cfg.learning
+        th = self.learner.theta
+        if th <= lc.theta_min + 1e-9 or th >= lc.theta_max - 1e-9:
+            bits |= FAULT_THETA_LIMIT
+        if self.edge.stats.tx_failed:
+            bits |= FAULT_TX
+        return bits
+
+    def _send_status(self) -> None:
+        if self.bus_down or self.out.status is None:
+            return
+        r = self.last_result
+        err = 0.0 if r is None or r.error is None else max(min(r.error, 0.32767), -0.32768)
+        frame = self.out.status_frame({
+            "LearnState": LEARN_STATE[self.learn_state()],
+            "FreezeReason": (r.freeze if r else 0) & 0xFF,
+            "FaultBits": self.fault_bits(),
+            "Iteration": (r.iteration if r else 0) % 65536,
+            "LastError": round(err, 5),
+        })
+        if frame is not None and self.edge.send(frame):
+            self.stats.status_frames += 1
+
+    def status_text(self) -> str:
+        r = self.last_result
+        why = ",".join(Freeze.describe(r.freeze)) if r else "no cycle yet"
+        return f"{self.learn_state()} theta={self.learner.theta:.4f} cell={self.learner.cell} " \
+               f"iteration={r.iteration if r else 0} freeze={why or '-'}"
+
+    # -- persistence / shutdown ----------------------------------------------------------------------
+    def learned_state(self) -> LearnedState:
+        return LearnedState(self.cfg.learning.cycles_per_iteration, self.learner.patterns(),
+                            {c: e.updates // self.cfg.learning.cycles_per_iteration
+                             for c, e in self.learner.cells.items()})
+
+    def save_state(self) -> None:
+        st = self.learned_state()
+        self.seq += 1
+        st.seq = self.seq
+        try:
+            self.store.save(st)
+            self.stats.state_saves += 1
+        except StateError as exc:
+            self.stats.state_save_failures += 1
+            log.error("state save failed", extra={"error": str(exc)})
+
+    def shutdown(self) -> None:
+        self.notifier.stopping()
+        if self.learner.cells:
+            self.save_state()
+        self.edge.close()
+        log.info("stopped", extra={"cycles": self.stats.cycles, "theta": round(self.learner.theta, 5),
+                                   "frames_rx": self.edge.stats.rx, "frames_tx": self.edge.stats.tx,
+                                   "rejected": self.codec.rejections.total})
+
+    def counters(self) -> dict:
+        """Frame and rejection counters (for summaries, status and tests)."""
+        e, c = self.edge.stats, self.codec
+        return {
+            "frames_rx": e.rx, "frames_tx": e.tx, "frames_rejected": c.rejections.total,
+            "rejected_by_reason": dict(c.rejections.by_reason), "rejected_by_input": dict(c.rejections.by_input),
+            "frames_unknown": c.unknown_frames, "kernel_drops": e.kernel_drops, "tx_failed": e.tx_failed,
+            "tx_retries": e.tx_retries, "bus_lost": e.lost, "bus_reopens": e.reopens,
+            "error_frames": e.error_frames, "model_rejections": self.learner.model_rejections,
+            "cycles": self.stats.cycles, "learning_cycles": self.stats.learning_cycles,
+            "missed_cycles": self.assembler.missed_cycles, "state_saves": self.stats.state_saves,
+            "freeze_counts": dict(self.stats.freeze_counts),
+        }

@@ -1,0 +1,105 @@
+"""The embedded default: ECU simulator and daemon on python-can's in-process ``virtual`` bus.
+
+Both run in this process (the daemon in a thread), exchanging real frames encoded with the bench
+DBC; no hardware, no root. The summary has the same fields as ``railcal simulate`` plus frame
+counts.
+"""
+
+from __future__ import annotations
+
+import threading
+import uuid
+from importlib import resources
+from pathlib import Path
+from typing import Callable
+
+import can
+import numpy as np
+
+from railcal.config import DaemonConfig, load_config
+from railcal.daemon.service import Daemon
+from railcal.scenario import Scenario
+from railcal.sim.ecu import EcuSimulator
+from railcal.sim.metrics import fuel_summary
+
+
+def bench_config_path() -> Path:
+    return Path(str(resources.files("railcal.dbc") / "railcal-bench.toml"))
+
+
+def config_for_scenario(scn: Scenario, state_dir: Path, interface: str = "virtual",
+                        channel: str = "railcal-demo") -> DaemonConfig:
+    """The bench configuration with the scenario's engine and calibrator settings filled in."""
+    cfg = load_config(bench_config_path())
+    cal = scn.calibrator
+    p0 = scn.points[0]
+    learning = cfg.learning.model_copy(update={
+        "gains": cal.gains, "cycles_per_iteration": cal.cycles_per_iteration, "lead": cal.lead,
+        "closure": cal.closure, "cyl_pressure_pa": cal.cyl_pressure_pa})
+    update = {
+        "bus": cfg.bus.model_copy(update={"interface": interface, "channel": channel}),
+        "engine": scn.engine,
+        "model": cfg.model.model_copy(update={
+            "volumetric_efficiency": p0.volumetric_efficiency,
+            "sensor_delay_cycles": cal.sensor_delay_cycles if cal.sensor_delay_cycles is not None
+            else scn.lambda_sensor.delay_cycles,
+            "sensor_lag_s": cal.sensor_lag_s if cal.sensor_lag_s is not None else scn.lambda_sensor.lag_s}),
+        "learning": learning,
+        "guard": cfg.guard.model_copy(update={"activation_cycles": cal.activation_cycle}),
+        "state": cfg.state.model_copy(update={"directory": state_dir}),
+        "injector": scn.model_injector,
+    }
+    return DaemonConfig.model_validate({**cfg.model_dump(), **{k: (v.model_dump() if hasattr(v, "model_dump") else v)
+                                                                for k, v in update.items()}})
+
+
+def run_demo(scn: Scenario, cycles: int, speed: float, state_dir: Path,
+             progress: Callable[[int], None] | None = None) -> dict:
+    """Run the closed loop over the virtual bus and return the summary."""
+    channel = f"railcal-demo-{uuid.uuid4().hex[:8]}"
+    cfg = config_for_scenario(scn, state_dir, "virtual", channel)
+    first_learning: list[int] = []
+    fe_pred = np.full(cycles, np.nan)
+    fe_meas = np.full(cycles, np.nan)
+
+    def on_cycle(res, sample):
+        k = sample.counter if sample.counter is not None else res.index
+        if res.learning and not first_learning:
+            first_learning.append(k)
+        if 0 <= k < cycles:
+            fe_pred[k] = np.nan if res.fe_predicted is None else res.fe_predicted
+            fe_meas[k] = np.nan if res.fe_measured is None else res.fe_measured
+
+    daemon = Daemon(cfg, on_cycle=on_cycle)
+    thread = threading.Thread(target=daemon.run, name="railcal-daemon", daemon=True)
+    thread.start()
+    daemon.edge.up.wait(5.0)
+    with can.Bus(interface="virtual", channel=channel) as bus:
+        ecu = EcuSimulator(scn, bus, speed=speed)
+        rec = ecu.run(cycles, progress)
+    daemon.stop()
+    thread.join(timeout=10.0)
+    activation = first_learning[0] if first_learning else cycles
+    desired = np.array(rec.desired_mg)
+    actual = np.array(rec.actual_mg)
+    s = fuel_summary(desired, actual, activation)
+    counters = daemon.counters()
+    s.update({
+        "scenario": scn.name,
+        "cycles": len(actual),
+        "speed": speed,
+        "activation_cycle": activation,
+        "theta_final": float(rec.theta[-1]) if rec.theta else float("nan"),
+        "theta_mean_last_iteration": float(np.mean(rec.theta[-cfg.learning.cycles_per_iteration:])),
+        "frames_rx": counters["frames_rx"],
+        "frames_tx": counters["frames_tx"],
+        "frames_rejected": counters["frames_rejected"],
+        "ecu_frames_tx": rec.frames_tx,
+        "ecu_theta_rx": rec.theta_rx,
+        "ecu_theta_rejected": rec.theta_rejected,
+        "ecu_fallbacks": rec.fallbacks,
+        "daemon": counters,
+        "_trace": {"desired_mg": desired, "actual_mg": actual, "theta": np.array(rec.theta),
+                   "fe_predicted": fe_pred[:len(actual)], "fe_measured": fe_meas[:len(actual)]},
+    })
+    return s

@@ -1,0 +1,248 @@
+"""The ECU simulator: plays the ECU, the engine and the lambda module on any python-can bus.
+
+It runs the plant of a scenario cycle by cycle in (scaled) real time, broadcasts the bench DBC's
+frames at their rates with E2E counter and CRC, receives ``RC_Theta``, checks its CRC and counter
+and applies theta in its injector model. When valid theta frames stop for longer than the timeout,
+or fail their checks, it falls back to theta = 1 (the nominal injector), as a production ECU would.
+
+``speed`` > 1 runs the engine faster than real time; every period (frames, cycles, timeout) is
+divided by it, so the daemon sees a consistent, faster engine.
+"""
+
+from __future__ import annotations
+
+import heapq
+import logging
+import math
+import threading
+import time
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+
+import can
+import cantools
+import numpy as np
+
+from railcal.codec.e2e import E2EChecker, E2EProtector, E2EStatus, layout_from_message
+from railcal.numerics.o2model import o2_to_lambda
+from railcal.numerics.plant import EnginePlant, SensorModel
+from railcal.scenario import OperatingPoint, Scenario
+
+log = logging.getLogger("railcal.ecu_sim")
+
+THETA_DEFAULT, THETA_RAILCAL, THETA_FALLBACK_TIMEOUT, THETA_FALLBACK_E2E = 0, 1, 2, 3
+SENDS = ("ECU_Engine", "ECU_Rail", "ECU_Intake", "ECU_Injection", "ECU_Exhaust", "LAMBDA_Status", "BENCH_Control")
+
+
+def bench_dbc_path() -> Path:
+    return Path(str(resources.files("railcal.dbc") / "railcal.dbc"))
+
+
+@dataclass
+class EcuRecord:
+    """Ground truth per engine cycle, for summaries and tests."""
+
+    desired_mg: list[float] = field(default_factory=list)
+    actual_mg: list[float] = field(default_factory=list)
+    theta: list[float] = field(default_factory=list)
+    source: list[int] = field(default_factory=list)
+    rpm: list[float] = field(default_factory=list)
+    fe_true: list[float] = field(default_factory=list)
+    frames_tx: int = 0
+    theta_rx: int = 0
+    theta_rejected: int = 0
+    fallbacks: int = 0
+
+
+class EcuSimulator:
+    """:param scn: scenario (engine, points, injectors, rail, faults).
+    :param bus: an open python-can bus.
+    :param speed: time scale factor (10 = ten times faster than real time).
+    :param theta_timeout_s: engine-time without a valid theta frame before falling back to 1.
+    :param injection_fraction: when in the cycle the fuel is computed (0..1 of the cycle after IVC).
+    """
+
+    def __init__(self, scn: Scenario, bus: can.BusABC, speed: float = 1.0, theta_timeout_s: float = 0.5,
+                 injection_fraction: float = 0.5, dbc_path: Path | None = None, learn_enable: bool = True) -> None:
+        self.scn = scn
+        self.bus = bus
+        self.speed = speed
+        self.timeout = theta_timeout_s
+        self.inj_frac = injection_fraction
+        self.db = cantools.database.load_file(str(dbc_path or bench_dbc_path()), strict=True)
+        self.msgs = {n: self.db.get_message_by_name(n) for n in SENDS}
+        self.protect = {n: E2EProtector(layout_from_message(m)) for n, m in self.msgs.items()
+                        if layout_from_message(m) is not None}
+        self.theta_msg = self.db.get_message_by_name("RC_Theta")
+        tl = layout_from_message(self.theta_msg)
+        self.theta_check = E2EChecker(tl, max_delta_counter=3) if tl else None
+        self.geom = scn.engine.to_geometry()
+        self.rng = np.random.default_rng(scn.seed)
+        self.plant = EnginePlant(self.geom, scn.real_injector.to_injector(), scn.rail.to_rail(0.0),
+                                 scn.rail.cyl_pressure_pa, "eq5")
+        self.model_inj = scn.model_injector.to_injector()
+        self.learn_enable = learn_enable
+        self.record = EcuRecord()
+        self.stop_event = threading.Event()
+        self.theta_rx = 1.0
+        self.theta_valid_t = -math.inf
+        self.theta_applied = 1.0
+        self.theta_source = THETA_DEFAULT
+        self.cycle = 0
+        self.et_s = 0.0
+        self._bounds = np.cumsum([p.cycles for p in scn.points])
+
+    # -- operating point ---------------------------------------------------------------------------
+    def point(self, k: int) -> OperatingPoint:
+        i = int(np.searchsorted(self._bounds, k, side="right"))
+        pts = self.scn.points
+        return pts[min(i, len(pts) - 1)]  # past the schedule: the last point holds
+
+    def _measured(self, signal: str, truth: float) -> float:
+        f = self.scn.fault(signal)
+        v = truth + f.bias
+        if f.noise_sigma:
+            v += self.rng.normal(0.0, f.noise_sigma)
+        return v
+
+    # -- frames ------------------------------------------------------------------------------------
+    def _values(self, name: str) -> dict:
+        p = self.point(self.cycle)
+        if name == "ECU_Engine":
+            return {"EngineSpeed": self._measured("speed", p.speed_rpm), "CycleCounter": self.cycle % 65536,
+                    "FuelDesired": p.desired_fuel_mg}
+        if name == "ECU_Rail":
+            sensor = (p.rail_pressure_pa + self.scn.rail.sensor_offset_pa) / 1e6
+            return {"RailPressure": sensor, "RailPressureSetpoint": p.rail_pressure_pa / 1e6,
+                    "CylPressureEst": self.scn.calibrator.cyl_pressure_pa / 1e6}
+        if name == "ECU_Intake":
+            return {"IntakePressure": self._measured("intake_pressure", p.intake_pressure_pa) / 1e3,
+                    "IntakeTemp": self._measured("intake_temp", p.intake_temp_k) - 273.15,
+                    "IntakeO2": min(max(self._measured("intake_o2", self.plant.f_i), 0.0), 0.65)}
+        if name == "ECU_Injection":
+            return {"InjDuration": min(self.et_s * 1e6, 6553.5), "ThetaApplied": self.theta_applied,
+                    "ThetaSource": self.theta_source}
+        if name == "ECU_Exhaust":
+            return {"ExhPressure": self._measured("exhaust_pressure", p.exhaust_pressure_pa) / 1e3,
+                    "ExhTemp": self._measured("exhaust_temp", p.exhaust_temp_k) - 273.15,
+                    "EgrValvePos": min(100.0, p.egr_fraction * 200.0)}
+        if name == "LAMBDA_Status":
+            fe = min(max(self.sensor.output, 0.0), 0.2319)
+            lam = min(o2_to_lambda(fe), 65.0)
+            x_o2 = fe * 28.8 / 32.0 * 100.0
+            return {"Lambda": lam, "O2": min(x_o2, 25.0), "SensorState": 2}
+        if name == "BENCH_Control":
+            return {"LearnEnable": 1 if self.learn_enable else 0, "BenchState": 2, "ResetLearning": 0}
+        raise KeyError(name)
+
+    def send(self, name: str) -> None:
+        m = self.msgs[name]
+        values = {s.name: 0 for s in m.signals}
+        values.update(self._values(name))
+        payload = bytearray(m.encode(values, scaling=True, strict=False))
+        prot = self.protect.get(name)
+        if prot is not None:
+            payload = bytearray(prot.protect(payload))
+        try:
+            self.bus.send(can.Message(arbitration_id=m.frame_id, is_extended_id=False, data=bytes(payload)))
+            self.record.frames_tx += 1
+        except (can.CanError, OSError) as exc:
+            log.warning("ecu-sim send failed", extra={"error": str(exc), "message": name})
+
+    def _receive(self, msg: can.Message, sim_t: float) -> None:
+        if msg.arbitration_id != self.theta_msg.frame_id or msg.is_extended_id:
+            return
+        status = self.theta_check.check(msg.data) if self.theta_check else E2EStatus.OK
+        if not status.is_ok or len(msg.data) != self.theta_msg.length:
+            self.record.theta_rejected += 1
+            return
+        d = self.theta_msg.decode(msg.data, decode_choices=False)
+        theta = float(d["Theta"])
+        if not d.get("ThetaValid", 1) or not (0.5 <= theta <= 2.0):
+            self.record.theta_rejected += 1
+            return
+        self.theta_rx = theta
+        self.theta_valid_t = sim_t
+        self.record.theta_rx += 1
+
+    # -- engine ------------------------------------------------------------------------------------
+    def _inject_and_burn(self, k: int, t0: float, cycle_s: float) -> None:
+        p = self.point(k)
+        sim_now = t0 + self.inj_frac * cycle_s
+        if sim_now - self.theta_valid_t <= self.timeout:
+            theta, src = self.theta_rx, THETA_RAILCAL
+        else:
+            theta = 1.0
+            src = THETA_FALLBACK_TIMEOUT if self.record.theta_rx else THETA_DEFAULT
+            if self.theta_source == THETA_RAILCAL:
+                self.record.fallbacks += 1
+                log.warning("theta frames timed out: nominal injector (theta = 1)", extra={"cycle": k})
+        self.theta_applied, self.theta_source = theta, src
+        m_des = p.desired_fuel_mg * 1e-6
+        dp_sensor = p.rail_pressure_pa + self.scn.rail.sensor_offset_pa - self.scn.calibrator.cyl_pressure_pa
+        self.et_s = self.model_inj.energising_time(m_des, dp_sensor, theta) if m_des > 0 else 0.0
+        sq = float(self.plant.rail.mean_sqrt_dp(np.array([t0]), np.array([cycle_s]), self.geom.n_cyl,
+                                                self.scn.rail.cyl_pressure_pa, np.array([p.rail_pressure_pa]))[0])
+        delivered = self.plant.injector.flow_constant * self.et_s * sq
+        f_e = self.plant.step(p.intake_pressure_pa, p.intake_temp_k, p.exhaust_pressure_pa, p.exhaust_temp_k,
+                              p.speed_rpm, p.volumetric_efficiency, p.egr_fraction, delivered)
+        self.sensor.update(f_e)
+        r = self.record
+        r.desired_mg.append(p.desired_fuel_mg)
+        r.actual_mg.append(delivered * 1e6)
+        r.theta.append(theta)
+        r.source.append(src)
+        r.rpm.append(p.speed_rpm)
+        r.fe_true.append(f_e)
+
+    def run(self, cycles: int | None = None, progress=None) -> EcuRecord:
+        """Run ``cycles`` engine cycles (None: until :meth:`stop`). ``progress(k)`` is called per cycle."""
+        p0 = self.point(0)
+        self.plant.initialise(p0.intake_pressure_pa, p0.intake_temp_k, p0.exhaust_pressure_pa, p0.exhaust_temp_k,
+                              p0.speed_rpm, p0.volumetric_efficiency, p0.egr_fraction, p0.desired_fuel_mg * 1e-6)
+        ls = self.scn.lambda_sensor
+        pole = math.exp(-(120.0 / p0.speed_rpm) / ls.lag_s) if ls.lag_s > 0 else 0.0
+        self.sensor = SensorModel(self.plant.o2.f_e, ls.delay_cycles, pole, ls.bias, ls.noise_sigma, self.rng)
+        wall0 = time.monotonic()
+        # event queue in engine time: (t, order, kind, arg)
+        events: list[tuple[float, int, str, object]] = []
+        for i, name in enumerate(SENDS):
+            period = (self.msgs[name].cycle_time or 100) / 1000.0
+            heapq.heappush(events, (0.001 * i, 10 + i, "frame", (name, period)))
+        heapq.heappush(events, (0.0, 0, "cycle", 0))
+        t_cycle0 = 0.0
+        while not self.stop_event.is_set():
+            t, order, kind, arg = heapq.heappop(events)
+            # wait (and listen for theta) until this event is due
+            while True:
+                remaining = (wall0 + t / self.speed) - time.monotonic()
+                if remaining <= 0:
+                    break
+                msg = self.bus.recv(timeout=remaining)
+                if msg is not None:
+                    self._receive(msg, (time.monotonic() - wall0) * self.speed)
+            if kind == "frame":
+                name, period = arg  # type: ignore[misc]
+                self.send(name)
+                heapq.heappush(events, (t + period, order, kind, arg))
+            elif kind == "cycle":
+                k = int(arg)  # type: ignore[arg-type]
+                if cycles is not None and k >= cycles:
+                    break
+                self.cycle = k
+                t_cycle0 = t
+                cycle_s = 120.0 / self.point(k).speed_rpm
+                self.send("LAMBDA_Status")  # the exhaust O2 of cycle k, then the counter that closes it
+                self.send("ECU_Engine")
+                heapq.heappush(events, (t + self.inj_frac * cycle_s, 1, "inject", (k, t_cycle0, cycle_s)))
+                heapq.heappush(events, (t + cycle_s, 0, "cycle", k + 1))
+                if progress is not None:
+                    progress(k)
+            elif kind == "inject":
+                k, t0, cycle_s = arg  # type: ignore[misc]
+                self._inject_and_burn(k, t0, cycle_s)
+        return self.record
+
+    def stop(self) -> None:
+        self.stop_event.set()
