@@ -105,6 +105,12 @@ class Scenario(Strict):
     def _schedule(self) -> "Scenario":
         if any(p.cycles == 0 for p in self.points[:-1]):
             raise ValueError("points: only the last operating point may have cycles = 0 (until the end)")
+        for i, p in enumerate(self.points):
+            if p.rail_pressure_pa + self.rail.sensor_offset_pa <= self.calibrator.cyl_pressure_pa:
+                raise ValueError(f"points.{i}.rail_pressure_pa: the sensed rail pressure must exceed "
+                                 "calibrator.cyl_pressure_pa (injection needs dP > 0)")
+            if p.rail_pressure_pa <= self.rail.cyl_pressure_pa:
+                raise ValueError(f"points.{i}.rail_pressure_pa: must exceed rail.cyl_pressure_pa (dP > 0)")
         return self
 
     def fault(self, signal: str) -> SignalFault:

@@ -118,12 +118,16 @@ class Eilc:
         n = self._n
         p = self._pos
         e = 0.0 if error is None or not math.isfinite(error) else error
+        if e > 1.0 or e < -1.0:  # an O2 mass-fraction difference cannot exceed 1 in magnitude
+            e = 1.0 if e > 0.0 else -1.0
         d_old = self._dtheta[p]  # dtheta(k-N)
         if learn and error is not None:
             e_old = self._err[p]  # e(k-N)
             e_lead = self._err[(p + self.s.lead) % n] if self.s.lead < n else e  # e(k-N+lead)
             d = d_old + self.s.learning_gain * e_lead + self.s.compensation_gain * (e - e_old)
             step = self._step
+            if d != d:  # NaN (cannot happen with clipped errors and finite gains; belt and braces)
+                d = d_old
             if d > d_old + step:
                 d = d_old + step
             elif d < d_old - step:

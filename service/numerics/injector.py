@@ -44,6 +44,8 @@ class Injector:
             raise ModelInputError("ET", et_s, "energising time must be finite and >= 0")
         if not math.isfinite(dp_pa):
             raise ModelInputError("dP", dp_pa, "must be finite")
+        if not (0.0 < theta < math.inf):
+            raise ModelInputError("theta", theta, "must be finite and > 0")
         return theta * self.flow_constant * et_s * math.copysign(math.sqrt(abs(dp_pa)), dp_pa)
 
     def energising_time(self, m_f: float, dp_pa: float, theta: float = 1.0) -> float:

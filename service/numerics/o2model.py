@@ -129,6 +129,10 @@ def coefficients(g: GasMasses, m_f: float, closure: Closure = "eq5", n_ev: int =
 
 def fixed_point(c: Coefficients, f_i: float, m_f: float) -> tuple[float, float]:
     """Steady state (F_c*, F_e*) of eqs (8)-(9) for constant F_i and m_f (2x2 solve)."""
+    if not (0.0 <= f_i <= 1.0):
+        raise ModelInputError("F_i", f_i, "intake O2 mass fraction must be in [0, 1]")
+    if not (0.0 <= m_f < math.inf):
+        raise ModelInputError("m_f", m_f, "fuel mass must be finite and >= 0")
     c1, c2, c3, c4, c5, c6, c7 = c
     b1 = c3 * f_i + c4 * m_f
     b2 = c7 * m_f

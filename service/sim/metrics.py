@@ -11,7 +11,7 @@ def cycles_to_band(ratio: np.ndarray, activation: int, band: float, min_tail: in
     :param ratio: delivered/desired fuel per cycle.
     :returns: the cycle count, or -1 if that final in-band stretch is shorter than ``min_tail``.
     """
-    outside = np.nonzero(np.abs(ratio - 1.0) > band)[0]
+    outside = np.nonzero(~(np.abs(ratio - 1.0) <= band))[0]  # NaN counts as outside
     first_ok = int(outside[-1]) + 1 if outside.size else 0
     first_ok = max(first_ok, activation)
     if len(ratio) - first_ok < min_tail:
