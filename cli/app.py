@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import typer
 
-from railcal.cli import check_config, criterion, demo, ecu_sim, run, simulate
+from railcal.cli import check_config, criterion, demo, ecu_sim, run, simulate, tune
 
 app = typer.Typer(
     name="railcal",
@@ -16,6 +16,7 @@ app = typer.Typer(
 
 app.command("simulate")(simulate.command)
 app.command("criterion")(criterion.command)
+app.command("tune")(tune.command)
 app.command("demo")(demo.command)
 app.command("run")(run.command)
 app.command("ecu-sim")(ecu_sim.command)

@@ -27,10 +27,12 @@ def fail(message: str, code: int = EXIT_USAGE) -> NoReturn:
     raise typer.Exit(code)
 
 
-def parse_gains(text: str | None) -> tuple[float, float] | None:
-    """``"L,K"`` -> (L, K)."""
+def parse_gains(text: str | None) -> tuple[float, float] | None | str:
+    """``"L,K"`` -> (L, K); ``"auto"`` is returned as is."""
     if text is None:
         return None
+    if text.strip() == "auto":
+        return "auto"
     try:
         l_text, k_text = text.split(",")
         gains = (float(l_text), float(k_text))

@@ -20,6 +20,9 @@ def command(
     """Evaluate criterion (54') at each operating point; exit 0 if it holds everywhere, 1 if not."""
     scn = load_scenario(scenario)
     g = parse_gains(gains)
+    if g == "auto":
+        scn = scn.model_copy(update={"calibrator": scn.calibrator.model_copy(update={"gains": "auto"})})
+        g = None
     points = []
     all_hold = True
     for i in range(len(scn.points)):

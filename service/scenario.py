@@ -14,6 +14,7 @@ from typing import Literal
 from pydantic import Field, model_validator
 
 from railcal.errors import ConfigError
+from railcal.numerics.cells import cell_index
 from railcal.numerics.plant import RailPressure, RailWave
 from railcal.settings import (
     EngineSection,
@@ -83,6 +84,12 @@ class CalibratorSection(LearningSection):
     sensor_lag_s: float | None = Field(None, ge=0, description="assumed lambda lag; None = the true one")
     theta_min: float = Field(0.3, gt=0, le=1)
     theta_max: float = Field(3.0, ge=1, le=10)
+    resume_cycles: int = Field(10, ge=0, description="cycles after a fuel cut or point change before learning resumes")
+    speed_edges_rpm: list[float] = Field([], description="operating-point cells: speed edges")
+    fuel_edges_mg: list[float] = Field([], description="operating-point cells: fuel-demand edges")
+
+    def cell_of(self, speed_rpm: float, fuel_mg: float) -> int:
+        return cell_index(self.speed_edges_rpm, self.fuel_edges_mg, speed_rpm, fuel_mg)
 
 
 class Scenario(Strict):

@@ -80,7 +80,8 @@ class LearningSection(Strict):
     gains: tuple[float, float] | Literal["auto"] = Field(
         (-1.2, -1.2), description="(L, K) of eq 39, or 'auto' to design them from criterion (54)")
     cycles_per_iteration: int = Field(10, ge=1, le=1000)
-    lead: int = Field(1, ge=1, description="error lead in cycles; 1 + the lambda transport delay (SPEC 6.7)")
+    lead: int | Literal["auto"] = Field(
+        1, description="error lead in cycles (>= 1); 'auto' = 1 + the lambda transport delay (SPEC 6.7)")
     activation_cycle: int = Field(110, ge=0, description="first engine cycle with learning (simulation)")
     theta_min: float = Field(0.8, gt=0, le=1)
     theta_max: float = Field(1.25, ge=1, le=10)
@@ -90,6 +91,11 @@ class LearningSection(Strict):
     cyl_pressure_pa: float = Field(6e6, ge=0, lt=5e7, description="estimate of in-cylinder pressure at injection")
     o2_noise_sigma: float = Field(0.001, ge=0, lt=0.05, description="exhaust O2 sensor noise for gains='auto'")
     fuel_noise_budget_mg: float = Field(0.25, gt=0, description="cycle-mean fuel RMS budget for gains='auto'")
+    overrun_adaptation: bool = Field(False, description="learn O2 sensor offsets during fuel cut-off")
+    overrun_max_offset: float = Field(0.03, gt=0, le=0.1, description="plausible O2 offset, mass fraction")
+    diagnostic: bool = Field(True, description="freeze learning on an implausible correction")
+    diagnostic_limit: float = Field(0.15, gt=0, lt=1, description="implausible |theta - 1| (learned mean)")
+    diagnostic_debounce_cycles: int = Field(20, ge=1)
 
     @field_validator("gains")
     @classmethod
@@ -102,15 +108,21 @@ class LearningSection(Strict):
 
     @model_validator(mode="after")
     def _lead(self) -> "LearningSection":
-        if self.lead > self.cycles_per_iteration:
-            raise ValueError("lead must not exceed cycles_per_iteration")
+        if self.lead != "auto" and not 1 <= self.lead <= self.cycles_per_iteration:
+            raise ValueError("lead must be in 1..cycles_per_iteration, or 'auto'")
         return self
 
-    def eilc_settings(self, gains: tuple[float, float] | None = None) -> EilcSettings:
+    def resolved_lead(self, sensor_delay_cycles: int) -> int:
+        """The lead in cycles: as configured, or 1 + the lambda transport delay for 'auto'."""
+        lead = 1 + sensor_delay_cycles if self.lead == "auto" else self.lead
+        return min(max(lead, 1), self.cycles_per_iteration)
+
+    def eilc_settings(self, gains: tuple[float, float] | None = None, sensor_delay_cycles: int = 0) -> EilcSettings:
+        """EILC settings; ``gains`` overrides the configured (or designed, for 'auto') gains."""
         l, k = gains if gains is not None else (self.gains if self.gains != "auto" else (-1.2, -1.2))
         return EilcSettings(
             learning_gain=l, compensation_gain=k, cycles_per_iteration=self.cycles_per_iteration,
-            lead=self.lead, theta_min=self.theta_min, theta_max=self.theta_max,
+            lead=self.resolved_lead(sensor_delay_cycles), theta_min=self.theta_min, theta_max=self.theta_max,
             max_step_per_iteration=self.max_step_per_iteration,
         )
 

@@ -7,7 +7,6 @@ with the desired fuel and the measured signals to give F^_e(k+1).
 
 from __future__ import annotations
 
-import bisect
 import math
 from dataclasses import dataclass
 
@@ -15,6 +14,7 @@ from railcal.config import DaemonConfig
 from railcal.daemon.assembler import CycleSample
 from railcal.daemon.guard import Freeze, SteadyDetector, WarmUp
 from railcal.errors import ModelInputError
+from railcal.numerics.cells import cell_index
 from railcal.numerics.eilc import Eilc
 from railcal.numerics.o2model import O2Model, lambda_to_o2
 from railcal.numerics.plant import SensorModel
@@ -74,9 +74,7 @@ class Learner:
     # -- cells -------------------------------------------------------------------------------------
     def cell_of(self, speed_rpm: float, fuel_kg: float) -> int:
         c = self.cfg.cells
-        i = bisect.bisect_right(c.speed_edges_rpm, speed_rpm)
-        j = bisect.bisect_right(c.fuel_edges_mg, fuel_kg * 1e6)
-        return i * (len(c.fuel_edges_mg) + 1) + j
+        return cell_index(c.speed_edges_rpm, c.fuel_edges_mg, speed_rpm, fuel_kg * 1e6)
 
     def eilc(self, cell: int) -> Eilc:
         e = self.cells.get(cell)

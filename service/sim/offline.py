@@ -17,7 +17,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from railcal.numerics.criterion import CriterionResult, SensorDynamics, admissible_ranges, evaluate
+from railcal.numerics.adaptation import CorrectionDiagnostic, OverrunAdapter
 from railcal.numerics.eilc import Eilc
+from railcal.numerics.tuning import GainDesign, design_gains
 from railcal.numerics.o2model import O2Model, coefficients, gas_masses
 from railcal.numerics.plant import EnginePlant, SensorModel
 from railcal.scenario import Scenario
@@ -81,12 +83,14 @@ class Trace:
     fe_measured: np.ndarray
     error: np.ndarray
     learning: np.ndarray
+    cell: np.ndarray
 
-    COLUMNS = ("cycle", "rpm", "desired_mg", "actual_mg", "theta", "fe_predicted", "fe_measured", "error", "learning")
+    COLUMNS = ("cycle", "rpm", "desired_mg", "actual_mg", "theta", "fe_predicted", "fe_measured", "error", "learning",
+               "cell")
 
     def write_csv(self, path) -> None:
         data = np.column_stack([getattr(self, c) for c in self.COLUMNS])
-        fmt = ["%d", "%.3f", "%.6f", "%.6f", "%.7f", "%.7f", "%.7f", "%.4e", "%d"]
+        fmt = ["%d", "%.3f", "%.6f", "%.6f", "%.7f", "%.7f", "%.7f", "%.4e", "%d", "%d"]
         np.savetxt(path, data, delimiter=",", header=",".join(self.COLUMNS), comments="", fmt=fmt)
 
 
@@ -100,12 +104,67 @@ def _sensor_dynamics(scn: Scenario, cycle_s: float) -> tuple[int, float, int, fl
     return ls.delay_cycles, pole, a_delay, a_pole
 
 
-def simulate(scn: Scenario, cycles: int | None = None, gains: tuple[float, float] | None = None) -> Trace:
-    """Run the closed loop for ``cycles`` engine cycles (default: the scenario's) and return the trace."""
+def point_coefficients(scn: Scenario, point: int):
+    """The calibrator model's C1..C7 at a point's nominal signals and desired fuel (SPEC 6.4, step 1)."""
+    p = scn.points[point]
+    geom = scn.engine.to_geometry()
+    cal = scn.calibrator
+    return coefficients(gas_masses(geom, p.intake_pressure_pa, p.intake_temp_k, p.exhaust_pressure_pa,
+                                   p.exhaust_temp_k, p.speed_rpm, p.volumetric_efficiency),
+                        p.desired_fuel_mg * MG, cal.closure, geom.exhaust_events_per_step)
+
+
+def assumed_sensor(scn: Scenario, point: int = 0) -> SensorDynamics | None:
+    """The lambda-sensor dynamics the calibrator puts into its prediction path."""
+    _, _, delay, pole = _sensor_dynamics(scn, 120.0 / scn.points[point].speed_rpm)
+    return SensorDynamics(delay, pole) if (delay or pole) else None
+
+
+def design_for_point(scn: Scenario, point: int = 0, theta: float = 1.0) -> GainDesign:
+    """Auto gains (issue 7) at a point from its C, gamma = m_f,des/theta and the noise budget."""
+    cal = scn.calibrator
+    sensor = assumed_sensor(scn, point)
+    lead = cal.resolved_lead(sensor.delay_cycles if sensor else 0)
+    gamma = scn.points[point].desired_fuel_mg * MG / theta
+    return design_gains(point_coefficients(scn, point), gamma, cal.cycles_per_iteration, lead, cal.o2_noise_sigma,
+                        cal.fuel_noise_budget_mg * MG, sensor)
+
+
+@dataclass
+class SimResult:
+    """A run's per-cycle trace plus what the calibrator ended with."""
+
+    trace: "Trace"
+    theta_by_cell: dict[int, float]
+    gains_by_cell: dict[int, tuple[float, float]]
+    designs: dict[int, GainDesign]
+    offsets: dict[str, float]
+    overrun_adaptations: int
+    diagnostic_cycle: int
+    diagnostic_reason: str
+
+
+def simulate(scn: Scenario, cycles: int | None = None, gains: tuple[float, float] | None = None,
+             lead: int | None = None) -> Trace:
+    """Run the closed loop and return the per-cycle trace (see :func:`simulate_full`)."""
+    return simulate_full(scn, cycles, gains, lead).trace
+
+
+def simulate_full(scn: Scenario, cycles: int | None = None, gains: tuple[float, float] | None = None,
+                  lead: int | None = None) -> SimResult:
+    """Run the closed loop for ``cycles`` engine cycles (default: the scenario's).
+
+    :param gains: (L, K) overriding the scenario's; the scenario's ``gains = "auto"`` designs them
+        per cell from criterion (54) and the noise budget.
+    :param lead: overrides the scenario's lead.
+    """
     n = cycles or scn.cycles
     sch = expand_schedule(scn, n)
     geom = scn.engine.to_geometry()
     cal = scn.calibrator
+    if lead is not None:
+        cal = cal.model_copy(update={"lead": lead})
+        scn = scn.model_copy(update={"calibrator": cal})
     rng = np.random.default_rng(scn.seed)
     real = scn.real_injector.to_injector()
     model_inj = scn.model_injector.to_injector()
@@ -145,14 +204,37 @@ def simulate(scn: Scenario, cycles: int | None = None, gains: tuple[float, float
     meas_sensor = SensorModel(plant.o2.f_e, delay, pole, ls.bias, ls.noise_sigma, rng)
     model_sensor = SensorModel(model.f_e, a_delay, a_pole)
 
-    eilc = Eilc(cal.eilc_settings(gains))
+    eilcs: dict[int, Eilc] = {}
+    gains_by_cell: dict[int, tuple[float, float]] = {}
+    designs: dict[int, GainDesign] = {}
+
+    def cell_eilc(cell: int, point: int) -> Eilc:
+        e = eilcs.get(cell)
+        if e is None:
+            g = gains
+            if g is None and cal.gains == "auto":
+                d = design_for_point(scn, point)
+                designs[cell] = d
+                g = (d.learning_gain, d.compensation_gain)
+            e = eilcs[cell] = Eilc(cal.eilc_settings(g, a_delay))
+            gains_by_cell[cell] = (e.s.learning_gain, e.s.compensation_gain)
+        return e
+
+    adapter = OverrunAdapter(max_offset=cal.overrun_max_offset) if cal.overrun_adaptation else None
+    diag = (CorrectionDiagnostic(cal.diagnostic_limit, cal.diagnostic_debounce_cycles, (cal.theta_min, cal.theta_max))
+            if cal.diagnostic else None)
+    diag_cycle = -1
     k_on = cal.activation_cycle
     record_errors = cal.initial_errors == "recorded"
+    resume = cal.resume_cycles
+    cells = [cal.cell_of(p.speed_rpm, p.desired_fuel_mg) for p in scn.points]
 
     out = {c: np.empty(n) for c in Trace.COLUMNS}
-    theta_arr, actual_arr, pred_arr, meas_arr, err_arr, learn_arr = (
-        out["theta"], out["actual_mg"], out["fe_predicted"], out["fe_measured"], out["error"], out["learning"])
+    theta_arr, actual_arr, pred_arr, meas_arr, err_arr, learn_arr, cell_arr = (
+        out["theta"], out["actual_mg"], out["fe_predicted"], out["fe_measured"], out["error"], out["learning"],
+        out["cell"])
     m_f_des = sch.m_f_des.tolist()
+    pidx = sch.point_index.tolist()
     p_i, t_i, p_e, t_e, spd, eta, egr = (a.tolist() for a in (sch.p_i, sch.t_i, sch.p_e, sch.t_e,
                                                               sch.speed_rpm, sch.eta_v, sch.egr))
     mp_i, mt_i, mp_e, mt_e, mspd = (a.tolist() for a in (m_p_i, m_t_i, m_p_e, m_t_e, m_speed))
@@ -161,29 +243,55 @@ def simulate(scn: Scenario, cycles: int | None = None, gains: tuple[float, float
     model_k = model_inj.flow_constant
     meas_out = meas_sensor.output
     pred_out = model_sensor.clean_output
+    prev_point = -1
+    steady = 0
+    eilc = cell_eilc(cells[0], 0)
     for k in range(n):
-        e = meas_out - pred_out  # (1)
-        learn = k >= k_on and m_f_des[k] > 0.0
+        mf = m_f_des[k]
+        overrun = mf <= 0.0
+        f_i_meas = plant.f_i + fi_off[k]
+        fe_meas = meas_out
+        if adapter is not None:
+            if adapter.update(overrun, meas_out, f_i_meas) and diag is not None:
+                diag.clear()  # the sensors were re-referenced: judge the correction afresh
+            fe_meas = meas_out - adapter.exhaust_offset
+            f_i_meas = f_i_meas - adapter.intake_offset
+        e = fe_meas - pred_out  # (1)
+        pt = pidx[k]
+        if pt != prev_point:
+            prev_point = pt
+            steady = 0
+            if not overrun:
+                eilc = cell_eilc(cells[pt], pt)
+        steady = 0 if overrun else steady + 1
+        frozen = diag is not None and diag.active
+        learn = k >= k_on and steady > resume and not frozen
         if learn:
             theta = eilc.step(e)  # (2)
+            if diag is not None and diag.update(theta, eilc.mean_theta()) and diag_cycle < 0:
+                diag_cycle = k
+        elif overrun or (k >= k_on and steady <= resume) or frozen:
+            theta = eilc.step(None, learn=False)  # transient or cut-off: hold, record nothing
         else:
             theta = eilc.step(e if record_errors else None, learn=False)
-        mf = m_f_des[k]
         et = mf / (theta * model_k * math.sqrt(dps[k])) if mf > 0.0 else 0.0  # (3) eq 32 inverted
         delivered = flow[k] * et
-        f_i_meas = plant.f_i + fi_off[k]
         f_e_plant = plant.step(p_i[k], t_i[k], p_e[k], t_e[k], spd[k], eta[k], egr[k], delivered)  # (4), (5)
         f_e_model = model.step(mp_i[k], mt_i[k], mp_e[k], mt_e[k], mspd[k], eta[k], f_i_meas, mf)
         theta_arr[k] = theta
         actual_arr[k] = delivered / MG
         pred_arr[k] = pred_out
-        meas_arr[k] = meas_out
+        meas_arr[k] = fe_meas
         err_arr[k] = e
         learn_arr[k] = learn
+        cell_arr[k] = cells[pt]
         meas_out = meas_sensor.update(f_e_plant)  # (6)
         pred_out = model_sensor.update(f_e_model)
-    return Trace(np.arange(n), sch.speed_rpm, sch.m_f_des / MG, actual_arr, theta_arr, pred_arr, meas_arr,
-                 err_arr, learn_arr)
+    trace = Trace(np.arange(n), sch.speed_rpm, sch.m_f_des / MG, actual_arr, theta_arr, pred_arr, meas_arr,
+                  err_arr, learn_arr, cell_arr)
+    return SimResult(trace, {c: e.mean_theta() for c, e in eilcs.items()}, gains_by_cell, designs,
+                     {"exhaust_o2": adapter.exhaust_offset, "intake_o2": adapter.intake_offset} if adapter else {},
+                     adapter.adaptations if adapter else 0, diag_cycle, diag.reason if diag else "")
 
 
 def expected_theta(scn: Scenario, point: int = 0, cycles: int = 1000) -> float:
@@ -205,38 +313,91 @@ def point_criterion(scn: Scenario, point: int = 0, gains: tuple[float, float] | 
     """Criterion (54') at an operating point, with the model's C at the desired fuel (SPEC 6.4)."""
     p = scn.points[point]
     cal = scn.calibrator
-    l, k = gains if gains is not None else (cal.gains if cal.gains != "auto" else (-1.2, -1.2))
-    geom = scn.engine.to_geometry()
-    m_f = p.desired_fuel_mg * MG
-    c = coefficients(gas_masses(geom, p.intake_pressure_pa, p.intake_temp_k, p.exhaust_pressure_pa,
-                                p.exhaust_temp_k, p.speed_rpm, p.volumetric_efficiency), m_f, cal.closure,
-                     geom.exhaust_events_per_step)
+    if gains is None:
+        gains = cal.gains if cal.gains != "auto" else _auto_gains(scn, point)
+    l, k = gains
+    c = point_coefficients(scn, point)
     theta_star = expected_theta(scn, point)
-    gamma = m_f / theta_star
-    delay, pole, _, _ = _sensor_dynamics(scn, 120.0 / p.speed_rpm)
-    sensor = SensorDynamics(delay, pole) if (delay or pole) else None
-    res = evaluate(c, gamma, l, k, cal.lead, sensor)
-    info = {"point": point, "speed_rpm": p.speed_rpm, "gains": [l, k], "lead": cal.lead,
+    gamma = p.desired_fuel_mg * MG / theta_star
+    sensor = assumed_sensor(scn, point)
+    lead = cal.resolved_lead(sensor.delay_cycles if sensor else 0)
+    res = evaluate(c, gamma, l, k, lead, sensor)
+    info = {"point": point, "speed_rpm": p.speed_rpm, "gains": [l, k], "lead": lead,
             "theta_expected": theta_star, "gamma_mg": gamma / MG}
     if with_region:
-        info["region"] = admissible_ranges(c, gamma, cal.lead, sensor)
+        info["region"] = admissible_ranges(c, gamma, lead, sensor)
     return res, info
 
 
-def run_summary(scn: Scenario, trace: Trace, gains: tuple[float, float] | None = None) -> dict:
-    """The JSON summary of ``railcal simulate`` (fields named in issue 2)."""
-    s = fuel_summary(trace.desired_mg, trace.actual_mg, scn.calibrator.activation_cycle)
+def _auto_gains(scn: Scenario, point: int) -> tuple[float, float]:
+    d = design_for_point(scn, point)
+    return d.learning_gain, d.compensation_gain
+
+
+def without_noise(scn: Scenario) -> Scenario | None:
+    """The scenario with every white-noise source removed (biases kept), or None if it has none."""
+    noisy = scn.lambda_sensor.noise_sigma > 0 or any(f.noise_sigma > 0 for f in scn.measurement.values())
+    if not noisy:
+        return None
+    return scn.model_copy(update={
+        "lambda_sensor": scn.lambda_sensor.model_copy(update={"noise_sigma": 0.0}),
+        "measurement": {k: f.model_copy(update={"noise_sigma": 0.0}) for k, f in scn.measurement.items()},
+    })
+
+
+def summarise(scn: Scenario, cycles: int | None = None, gains: tuple[float, float] | None = None) -> tuple[SimResult, dict]:
+    """Simulate and summarise; with noise, also the noise-free twin's convergence (same gains).
+
+    With sensor noise of the size of the 1 % band, "stays within 1 %" is a statement about the
+    noise, not the learning; the twin run separates the two: its ``cycles_to_1pct`` is the
+    convergence, the noisy run's ``fuel_rms_mg_after`` the spread.
+    """
+    result = simulate_full(scn, cycles, gains)
+    s = run_summary(scn, result, gains)
+    twin = without_noise(scn)
+    if twin is not None:
+        g = gains or result.gains_by_cell.get(int(result.trace.cell[-1]))
+        t = run_summary(twin, simulate_full(twin, cycles, g), g)
+        s["noise_free"] = {k: t[k] for k in ("fuel_mg_after", "fuel_error_pct_after", "cycles_to_1pct",
+                                             "cycles_to_0_5pct")}
+    return result, s
+
+
+def run_summary(scn: Scenario, run: "SimResult | Trace", gains: tuple[float, float] | None = None) -> dict:
+    """The JSON summary of ``railcal simulate`` (fields named in issues 2 and 7)."""
+    trace = run.trace if isinstance(run, SimResult) else run
+    s = fuel_summary(trace.desired_mg, trace.actual_mg, scn.calibrator.activation_cycle,
+                     window=scn.calibrator.cycles_per_iteration)
+    if gains is None and isinstance(run, SimResult) and run.gains_by_cell:
+        gains = run.gains_by_cell[int(trace.cell[scn.calibrator.activation_cycle % len(trace.cell)])] \
+            if int(trace.cell[scn.calibrator.activation_cycle % len(trace.cell)]) in run.gains_by_cell \
+            else next(iter(run.gains_by_cell.values()))
     crit, info = point_criterion(scn, 0, gains)
     s.update({
         "scenario": scn.name,
         "cycles": int(len(trace.cycle)),
         "gains": info["gains"],
+        "lead": info["lead"],
         "theta_final": float(trace.theta[-1]),
         "theta_mean_last_iteration": float(np.mean(trace.theta[-scn.calibrator.cycles_per_iteration:])),
         "theta_expected": info["theta_expected"],
         "criterion_max_rho": crit.max_rho,
         "criterion_w_at_max": crit.w_at_max,
+        "criterion_margin": crit.margin,
         "criterion_inner_loop_stable": crit.inner_loop_stable,
         "criterion_holds": crit.holds,
     })
+    if isinstance(run, SimResult):
+        s["theta_by_cell"] = {str(c): v for c, v in sorted(run.theta_by_cell.items())}
+        s["gains_by_cell"] = {str(c): list(v) for c, v in sorted(run.gains_by_cell.items())}
+        if run.designs:
+            s["auto_gains"] = {str(c): {"L": d.learning_gain, "K": d.compensation_gain, "max_rho": d.max_rho,
+                                        "margin": d.margin, "expected_cycles_to_1pct": d.cycles_to_1pct,
+                                        "expected_fuel_rms_mg": d.fuel_rms_mg}
+                               for c, d in sorted(run.designs.items())}
+        if run.offsets or scn.calibrator.overrun_adaptation:
+            s["sensor_offsets"] = run.offsets
+            s["overrun_adaptations"] = run.overrun_adaptations
+        s["diagnostic_cycle"] = run.diagnostic_cycle
+        s["diagnostic_reason"] = run.diagnostic_reason
     return s

@@ -28,7 +28,8 @@ SUMMARY_KEYS = {
     "desired_fuel_mg", "fuel_mg_before", "fuel_mg_after", "fuel_error_pct_after", "theta_final",
     "cycles_to_1pct", "cycles_to_0_5pct", "criterion_max_rho", "criterion_holds",
 }
-CSV_HEADER = ["cycle", "rpm", "desired_mg", "actual_mg", "theta", "fe_predicted", "fe_measured", "error", "learning"]
+CSV_HEADER = ["cycle", "rpm", "desired_mg", "actual_mg", "theta", "fe_predicted", "fe_measured", "error", "learning",
+              "cell"]
 
 
 def shipped_text(name: str) -> str:

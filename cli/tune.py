@@ -1,0 +1,71 @@
+"""``railcal tune``: design (L, K) from criterion (54) for an O2 noise level and a fuel-noise budget."""
+
+from __future__ import annotations
+
+from typing import Annotated, Optional
+
+import typer
+
+from railcal.cli.common import EXIT_FAIL, console, fail, guarded, parse_gains, summary_table, write_json
+from railcal.numerics.criterion import evaluate
+from railcal.numerics.tuning import noise_rms, step_cycles
+from railcal.scenario import load_scenario
+from railcal.sim.offline import MG, assumed_sensor, design_for_point, expected_theta, point_coefficients
+
+
+@guarded
+def command(
+    scenario: Annotated[str, typer.Option("--scenario", "-s")] = "paper-case1",
+    point: Annotated[int, typer.Option(min=0, help="operating point of the scenario")] = 0,
+    o2_noise: Annotated[float, typer.Option(min=0, help="O2 sensor noise sigma (mass fraction)")] = 0.001,
+    budget_mg: Annotated[float, typer.Option(min=0.001, help="cycle-mean fuel RMS budget, mg")] = 0.25,
+    check: Annotated[Optional[str], typer.Option(help="'L,K': evaluate these gains instead of designing")] = None,
+    json_flag: Annotated[bool, typer.Option("--json")] = False,
+) -> None:
+    """Pick the fastest admissible gains inside the noise budget; exit 1 if none (or --check fails)."""
+    scn = load_scenario(scenario)
+    if point >= len(scn.points):
+        fail(f"--point {point}: the scenario has {len(scn.points)} points")
+    cal = scn.calibrator.model_copy(update={"o2_noise_sigma": o2_noise, "fuel_noise_budget_mg": budget_mg})
+    scn = scn.model_copy(update={"calibrator": cal})
+    theta = expected_theta(scn, point)
+    sensor = assumed_sensor(scn, point)
+    lead = cal.resolved_lead(sensor.delay_cycles if sensor else 0)
+    gamma = scn.points[point].desired_fuel_mg * MG / theta
+    c = point_coefficients(scn, point)
+    ok = True
+    if check:
+        g = parse_gains(check)
+        if g == "auto" or g is None:
+            fail("--check takes 'L,K'")
+        l, k = g
+        res = evaluate(c, gamma, l, k, lead, sensor)
+        out = {"L": l, "K": k, "max_rho": res.max_rho, "margin": res.margin, "inner_loop_stable": res.inner_loop_stable,
+               "criterion_holds": res.holds,
+               "expected_cycles_to_1pct": step_cycles(c, gamma, l, k, cal.cycles_per_iteration, lead, sensor),
+               "expected_fuel_rms_mg": noise_rms(c, gamma, l, k, cal.cycles_per_iteration, lead, o2_noise, sensor) / MG}
+        ok = res.holds and out["expected_fuel_rms_mg"] <= budget_mg
+    else:
+        try:
+            d = design_for_point(scn, point, theta)
+        except ValueError as exc:
+            fail(str(exc), EXIT_FAIL)
+        out = {"L": d.learning_gain, "K": d.compensation_gain, "max_rho": d.max_rho, "margin": d.margin,
+               "inner_loop_stable": True, "criterion_holds": True, "expected_cycles_to_1pct": d.cycles_to_1pct,
+               "expected_fuel_rms_mg": d.fuel_rms_mg, "candidates": d.candidates, "admissible": d.admissible}
+    out.update({"scenario": scn.name, "point": point, "lead": lead, "o2_noise_sigma": o2_noise, "budget_mg": budget_mg,
+                "within_budget": out["expected_fuel_rms_mg"] <= budget_mg})
+    if json_flag:
+        write_json(out, "-")
+    else:
+        rows = [("gains L, K", f"{out['L']:g}, {out['K']:g} (lead {lead})"),
+                ("criterion max rho / margin", f"{out['max_rho']:.4f} / {out['margin']:+.4f}"),
+                ("inner loop", "stable" if out["inner_loop_stable"] else "UNSTABLE"),
+                ("expected cycles to 1 % (10 % step)", str(out["expected_cycles_to_1pct"])),
+                (f"expected fuel RMS at sigma {o2_noise:g}", f"{out['expected_fuel_rms_mg']:.3f} mg (budget {budget_mg:g})")]
+        if "admissible" in out:
+            rows.append(("admissible / candidates", f"{out['admissible']} / {out['candidates']}"))
+        title = f"{'check' if check else 'tune'} {scn.name} point {point}"
+        console.print(summary_table(title, rows))
+    if not ok:
+        raise typer.Exit(EXIT_FAIL)

@@ -1,0 +1,136 @@
+"""Gain design from criterion (54): the fastest admissible (L, K) inside a fuel-noise budget.
+
+For each candidate the design evaluates, on the linearised loop of SPEC 6.2 (G with the lambda
+sensor model, gamma = m_f,des/theta):
+
+* criterion (54') with a margin, and the inner-loop stability check (SPEC 6.4);
+* noise: white O2-sensor noise n (sigma, mass fraction) reaches the delivered fuel through
+  T(z) = gamma C(z) / (1 + gamma G(z) C(z)), C(z) = [L z^(lead-N) + K (1 - z^-N)] / (1 - z^-N)
+  (the EILC law (39) as a repetitive controller); fuel RMS = sigma sqrt(mean |T|^2 over w);
+* speed: cycles until the fuel error of a 10 % step in injector flow stays inside 1 %, from a
+  time-domain run of the same linear loop.
+
+Everything is linear and per operating point: the design is re-run when the cell changes.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from railcal.numerics.criterion import SensorDynamics, evaluate, transfer_polynomials
+from railcal.numerics.o2model import Coefficients
+
+
+@dataclass(frozen=True, slots=True)
+class GainDesign:
+    """The chosen gains and their expected figures."""
+
+    learning_gain: float
+    compensation_gain: float
+    max_rho: float
+    margin: float
+    cycles_to_1pct: int
+    fuel_rms_mg: float
+    candidates: int
+    admissible: int
+
+
+def noise_rms(c: Coefficients, gamma_kg: float, l: float, k: float, n: int, lead: int, sigma: float,
+              sensor: SensorDynamics | None = None, points: int = 16384) -> float:
+    """Cycle-mean fuel RMS (kg) caused by white O2 noise of ``sigma`` through the closed loop."""
+    num, den = transfer_polynomials(c, sensor)
+    w = (np.arange(points) + 0.5) * math.pi / points  # midpoints: never exactly on a harmonic
+    z = np.exp(1j * w)
+    g = np.polyval(num, z) / np.polyval(den, z)
+    zn = z ** (-n)
+    ctrl = (l * z ** (lead - n) + k * (1.0 - zn)) / (1.0 - zn)
+    t = gamma_kg * ctrl / (1.0 + gamma_kg * g * ctrl)
+    return float(sigma * math.sqrt(np.mean(np.abs(t) ** 2)))
+
+
+def step_cycles(c: Coefficients, gamma_kg: float, l: float, k: float, n: int, lead: int,
+                sensor: SensorDynamics | None = None, step: float = 0.10, band: float = 0.01,
+                horizon: int = 3000) -> int:
+    """Cycles until a ``step`` (relative) injector-flow error stays within ``band`` (linear loop).
+
+    Returns ``horizon`` if it does not settle. The plant is G (2 states) plus the sensor model,
+    driven by d - gamma dtheta with d = step * gamma (a flow error of ``step``).
+    """
+    num, den = transfer_polynomials(c, sensor)
+    # difference equation y(k) = -sum a_i y(k-i) + sum b_i u(k-i), den monic, num lower degree
+    a = den[1:]
+    deg = len(den) - 1
+    b = np.zeros(deg)
+    b[deg - len(num):] = num  # b[j] multiplies u(k-1-j)... aligned so that y = num/den u
+    ys = [0.0] * deg
+    us = [0.0] * deg
+    dth = [0.0] * n
+    es = [0.0] * n
+    last_out = 0
+    d = step * gamma_kg
+    for kk in range(horizon):
+        # output of the plant at this cycle from past inputs
+        y = -sum(a[i] * ys[-1 - i] for i in range(deg)) + sum(b[i] * us[-1 - i] for i in range(deg))
+        e = y
+        p = kk % n
+        e_old = es[p]
+        e_lead = es[(p + lead) % n] if lead < n else e
+        dt = dth[p] + l * e_lead + k * (e - e_old)
+        dth[p] = dt
+        es[p] = e
+        u = d - gamma_kg * dt  # fuel error entering the plant
+        ys.append(y)
+        us.append(u)
+        ys.pop(0)
+        us.pop(0)
+        if abs(u) > band * gamma_kg:
+            last_out = kk + 1
+        if kk - last_out > 4 * n and kk > 8 * n:
+            return last_out
+    return horizon
+
+
+def design_gains(c: Coefficients, gamma_kg: float, n: int, lead: int, o2_sigma: float, budget_kg: float,
+                 sensor: SensorDynamics | None = None, min_margin: float = 0.02,
+                 l_grid: np.ndarray | None = None, k_grid: np.ndarray | None = None) -> GainDesign:
+    """Fastest (L, K) with criterion margin >= ``min_margin``, a stable inner loop and fuel RMS
+    <= ``budget_kg`` at O2 noise ``o2_sigma``.
+
+    :raises ValueError: no candidate satisfies the constraints (the budget is too tight).
+    """
+    l_grid = np.linspace(-40.0, -0.5, 80) if l_grid is None else l_grid
+    k_grid = np.linspace(-20.0, 6.0, 27) if k_grid is None else k_grid
+    feasible = []
+    total = 0
+    for k in k_grid:
+        for l in l_grid:
+            total += 1
+            res = evaluate(c, gamma_kg, float(l), float(k), lead, sensor, points=801)
+            if not res.inner_loop_stable or res.margin < min_margin:
+                continue
+            rms = noise_rms(c, gamma_kg, float(l), float(k), n, lead, o2_sigma, sensor, points=4096)
+            if rms <= budget_kg:
+                feasible.append((res.max_rho, float(l), float(k), rms))
+    if not feasible:
+        raise ValueError("no admissible gains meet the fuel-noise budget; raise the budget or lower the noise")
+    # rank by a cheap proxy first, then the time-domain settle on the best few
+    scored = []
+    for max_rho, l, k, rms in feasible:
+        scored.append((_dc_rate(c, gamma_kg, l, k, lead, sensor), max_rho, l, k, rms))
+    scored.sort()
+    best = None
+    for _, max_rho, l, k, rms in scored[:40]:
+        cyc = step_cycles(c, gamma_kg, l, k, n, lead, sensor)
+        key = (cyc, rms)
+        if best is None or key < best[0]:
+            best = (key, l, k, max_rho, rms, cyc)
+    (_, l, k, max_rho, rms, cyc) = best  # type: ignore[misc]
+    return GainDesign(l, k, max_rho, 1.0 - max_rho, cyc, rms * 1e6, total, len(feasible))
+
+
+def _dc_rate(c, gamma_kg, l, k, lead, sensor) -> float:
+    res = evaluate(c, gamma_kg, l, k, lead, sensor, points=3)
+    return res.rho_dc
