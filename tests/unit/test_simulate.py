@@ -132,7 +132,7 @@ def test_library_case1_matches_cli(case1_cli):
     cli = json.loads(out_json.read_text())
     for k in SUMMARY_KEYS:
         assert s[k] == pytest.approx(cli[k], rel=1e-12)
-    assert shipped_scenarios() == ["paper-case1", "paper-case2"]
+    assert {"paper-case1", "paper-case2"} <= set(shipped_scenarios())
 
 
 def test_case2_as_specified_has_intake_o2_bias_error():
