@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import typer
 
-from railcal.cli import check_config, criterion, demo, ecu_sim, run, simulate, tune
+from railcal.cli import check_config, criterion, demo, ecu_sim, install_service, run, simulate, tune
 
 app = typer.Typer(
     name="railcal",
@@ -21,6 +21,7 @@ app.command("demo")(demo.command)
 app.command("run")(run.command)
 app.command("ecu-sim")(ecu_sim.command)
 app.command("check-config")(check_config.command)
+app.command("install-service")(install_service.command)
 
 
 def main() -> None:  # console-script entry point
