@@ -145,6 +145,14 @@ class StateSection(Strict):
     save_every_iterations: int = Field(1, ge=1)
 
 
+class RecordSection(Strict):
+    """The daemon's own recording: per-cycle CSV and raw frames, both rotated by size."""
+
+    cycles_csv: Path | None = Field(None, description="per-engine-cycle records (CSV)")
+    frames: Path | None = Field(None, description="raw frames; format by suffix: .blf .asc .log")
+    max_bytes: int = Field(50 * 1024 * 1024, ge=4096, description="rotate a file when it exceeds this size")
+
+
 class LogSection(Strict):
     level: Literal["debug", "info", "warning", "error"] = "info"
     format: Literal["logfmt", "json"] = "logfmt"
@@ -166,6 +174,7 @@ class DaemonConfig(Strict):
     guard: GuardSection = GuardSection()
     cells: CellsSection = CellsSection()
     state: StateSection = StateSection()
+    record: RecordSection = RecordSection()
     log: LogSection = LogSection()
 
     @field_validator("inputs")

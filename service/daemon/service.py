@@ -26,6 +26,7 @@ from railcal.daemon.assembler import CycleAssembler, CycleSample
 from railcal.daemon.guard import Freeze
 from railcal.daemon.learner import CycleResult, Learner
 from railcal.daemon.notify import Notifier
+from railcal.daemon.recorder import Recorder
 from railcal.daemon.state import LearnedState, StateStore
 from railcal.errors import BusError, StateError
 
@@ -86,6 +87,7 @@ class Daemon:
                                         self.codec.fixed, cfg.cycle.source)
         self.edge = BusEdge(cfg.bus, self.codec.kernel_filters(), bus_factory)
         self.on_cycle = on_cycle
+        self.recorder = Recorder(cfg.record)
         self.notifier = notifier or Notifier()
         self.stats = DaemonStats()
         self.q: queue.SimpleQueue = queue.SimpleQueue()
@@ -161,6 +163,7 @@ class Daemon:
                 delay = min(delay * 2, hi)
 
     def _frame(self, msg: can.Message) -> None:
+        self.recorder.frame(msg)
         for ch, value in self.codec.decode(msg):
             sample = self.assembler.update(ch.name, value, msg.timestamp)
             if sample is not None:
@@ -193,6 +196,7 @@ class Daemon:
                                      "learning": res.learning, "freeze": ",".join(Freeze.describe(res.freeze)) or "-",
                                      "error": None if res.error is None else round(res.error, 6),
                                      "iteration": res.iteration, "rejected": self.codec.rejections.total})
+        self.recorder.cycle(res, sample)
         if self.on_cycle is not None:
             self.on_cycle(res, sample)
 
@@ -287,6 +291,7 @@ class Daemon:
         if self.learner.cells:
             self.save_state()
         self.edge.close()
+        self.recorder.close()
         log.info("stopped", extra={"cycles": self.stats.cycles, "theta": round(self.learner.theta, 5),
                                    "frames_rx": self.edge.stats.rx, "frames_tx": self.edge.stats.tx,
                                    "rejected": self.codec.rejections.total})
