@@ -196,14 +196,28 @@ class EcuSimulator:
         r.rpm.append(p.speed_rpm)
         r.fe_true.append(f_e)
 
-    def run(self, cycles: int | None = None, progress=None) -> EcuRecord:
-        """Run ``cycles`` engine cycles (None: until :meth:`stop`). ``progress(k)`` is called per cycle."""
+    def initialise(self) -> None:
+        """Engine at the steady state of the first point; lambda sensor settled."""
         p0 = self.point(0)
         self.plant.initialise(p0.intake_pressure_pa, p0.intake_temp_k, p0.exhaust_pressure_pa, p0.exhaust_temp_k,
                               p0.speed_rpm, p0.volumetric_efficiency, p0.egr_fraction, p0.desired_fuel_mg * 1e-6)
         ls = self.scn.lambda_sensor
         pole = math.exp(-(120.0 / p0.speed_rpm) / ls.lag_s) if ls.lag_s > 0 else 0.0
         self.sensor = SensorModel(self.plant.o2.f_e, ls.delay_cycles, pole, ls.bias, ls.noise_sigma, self.rng)
+
+    def cycle_unpaced(self, k: int, t0: float) -> float:
+        """One engine cycle as fast as possible (no real-time pacing, no theta reception): every
+        message once, then the injection. Returns the cycle length (s). For fuzzing and benchmarks."""
+        self.cycle = k
+        cycle_s = 120.0 / self.point(k).speed_rpm
+        for name in ("LAMBDA_Status", "ECU_Engine") + tuple(n for n in SENDS if n not in ("LAMBDA_Status", "ECU_Engine")):
+            self.send(name)
+        self._inject_and_burn(k, t0, cycle_s)
+        return cycle_s
+
+    def run(self, cycles: int | None = None, progress=None) -> EcuRecord:
+        """Run ``cycles`` engine cycles (None: until :meth:`stop`). ``progress(k)`` is called per cycle."""
+        self.initialise()
         wall0 = time.monotonic()
         # event queue in engine time: (t, order, kind, arg)
         events: list[tuple[float, int, str, object]] = []
