@@ -93,9 +93,17 @@ def crc8_e2e_p1(data_id: int, data: bytes | bytearray | Iterable[int]) -> int:
     """
     if not 0 <= data_id <= 0xFFFF:
         raise ValueError(f"E2E data ID must be a 16-bit value, got {data_id!r}")
-    buf = bytearray((data_id & 0xFF, (data_id >> 8) & 0xFF))
-    buf.extend(data)
-    return Crc8E2EP1.calc(buf)
+    t = _TABLE
+    crc = t[data_id & 0xFF]
+    crc = t[crc ^ (data_id >> 8)]
+    for b in data:
+        crc = t[crc ^ b]
+    return crc
+
+
+# Byte-wise lookup table built from crccheck's own definition (CRC-8 without reflection, init 0,
+# xorout 0: the register after one byte b from 0 is calc([b])); ~15x faster than bitwise, same result.
+_TABLE = tuple(Crc8E2EP1.calc(bytes((b,))) for b in range(256))
 
 
 @dataclass(frozen=True, slots=True)
