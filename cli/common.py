@@ -23,7 +23,8 @@ EXIT_USAGE = 2  # bad arguments, configuration or scenario
 
 
 def fail(message: str, code: int = EXIT_USAGE) -> NoReturn:
-    err_console.print(f"[bold red]error:[/] {message}", highlight=False)
+    """Print ``error: message`` to stderr (plain text, no wrapping: scripts grep it) and exit."""
+    typer.echo(f"error: {message}", err=True)
     raise typer.Exit(code)
 
 

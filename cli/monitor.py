@@ -1,0 +1,53 @@
+"""``railcal monitor --config CFG``: live view of the bus as railcal sees it."""
+
+from __future__ import annotations
+
+import signal
+import threading
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+from railcal.cli.common import EXIT_FAIL, console, err_console, guarded, write_json
+from railcal.config import load_config
+from railcal.diag import bus_section, open_bus
+from railcal.diag.monitor import MonitorState, monitor, render
+
+
+@guarded
+def command(
+    config: Annotated[Path, typer.Option("--config", "-c", help="daemon configuration (TOML)")],
+    interface: Annotated[Optional[str], typer.Option(help="override bus.interface")] = None,
+    channel: Annotated[Optional[str], typer.Option(help="override bus.channel")] = None,
+    duration: Annotated[Optional[float], typer.Option(min=0.01, help="stop after this many seconds (default: Ctrl-C)")] = None,
+    json_flag: Annotated[bool, typer.Option("--json", help="no live view: print the final snapshot as JSON")] = False,
+    refresh: Annotated[float, typer.Option(min=0.05, help="refresh period of the live view, s")] = 0.25,
+) -> None:
+    """Inputs (DBC unit and SI, age, rate), measured vs predicted O2, theta, learning state, why learning
+    is frozen, rejected frames by reason. Exit 1 if no frame was received at all."""
+    cfg = load_config(config)
+    bus_cfg = bus_section(cfg, interface, channel)
+    state = MonitorState(cfg, config.parent)
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    title = f"railcal monitor {bus_cfg.interface}:{bus_cfg.channel}"
+    bus = open_bus(bus_cfg)
+    try:
+        if json_flag:
+            snap = monitor(bus, state, duration, stop=stop)
+        else:
+            from rich.live import Live
+
+            with Live(render(state.snapshot(), title), console=console, refresh_per_second=max(1.0, 1.0 / refresh),
+                      transient=False) as live:
+                snap = monitor(bus, state, duration, on_refresh=lambda s: live.update(render(s, title)),
+                               refresh_s=refresh, stop=stop)
+                live.update(render(snap, title))
+    finally:
+        bus.shutdown()
+    if json_flag:
+        write_json(snap, "-")
+    if snap["frames"] == 0:
+        err_console.print(f"[bold red]no frame received[/] on {bus_cfg.interface}:{bus_cfg.channel}")
+        raise typer.Exit(EXIT_FAIL)
