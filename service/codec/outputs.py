@@ -53,6 +53,7 @@ class OutputCodec:
             raise ConfigError(f"learning.theta_min/theta_max [{lo}, {hi}] exceed {msg.name}.{tsig.name}'s "
                               f"range [{tsig.minimum}, {tsig.maximum}]")
         self.theta = FrameEncoder(msg, cfg.data_ids.get(msg.name))
+        self._has_ref = "CycleRef" in names
         self.status = None
         if cfg.status_message:
             smsg = dbcs.message(cfg.status_message)
@@ -68,7 +69,7 @@ class OutputCodec:
             out.add(self.status.message.frame_id)
         return out
 
-    def theta_frame(self, theta: float, cell: int, valid: bool = True) -> can.Message:
+    def theta_frame(self, theta: float, cell: int, valid: bool = True, cycle_ref: int | None = None) -> can.Message:
         lo, hi = self.bounds
         if not (math.isfinite(theta) and lo <= theta <= hi):
             self.refused += 1
@@ -79,6 +80,8 @@ class OutputCodec:
             values[c.cell_signal] = min(max(cell, 0), 255)
         if c.valid_signal:
             values[c.valid_signal] = 1 if valid else 0
+        if cycle_ref is not None and self._has_ref:
+            values["CycleRef"] = cycle_ref & 0xFF
         return self.theta.encode(values)
 
     def status_frame(self, values: dict[str, float | int]) -> can.Message | None:

@@ -94,6 +94,7 @@ class Daemon:
         self.stop_event = threading.Event()
         self.bus_down = False
         self.last_result: CycleResult | None = None
+        self._cycle_ref: int | None = None
         self._last_saved_iteration = -1
         self._protected_used = self._protected_messages()
 
@@ -178,6 +179,7 @@ class Daemon:
     def _cycle(self, sample: CycleSample) -> None:
         res = self.learner.cycle(sample, self._trusted())
         self.last_result = res
+        self._cycle_ref = sample.counter if sample.counter is not None else res.index
         st = self.stats
         st.cycles += 1
         st.learning_cycles += res.learning
@@ -217,7 +219,7 @@ class Daemon:
         self._next_theta = time.monotonic() + self.cfg.output.theta_period_ms / 1000.0
         if self.bus_down:
             return
-        frame = self.out.theta_frame(self.learner.theta, self.learner.cell, True)
+        frame = self.out.theta_frame(self.learner.theta, self.learner.cell, True, self._cycle_ref)
         if self.edge.send(frame):
             self.stats.theta_frames += 1
 

@@ -75,7 +75,7 @@ def run_demo(scn: Scenario, cycles: int, speed: float, state_dir: Path,
     thread.start()
     daemon.edge.up.wait(5.0)
     with can.Bus(interface="virtual", channel=channel) as bus:
-        ecu = EcuSimulator(scn, bus, speed=speed)
+        ecu = EcuSimulator(scn, bus, speed=speed, min_timeout_wall_s=0.25, lockstep_s=0.25)
         rec = ecu.run(cycles, progress)
     daemon.stop()
     thread.join(timeout=10.0)
@@ -98,6 +98,8 @@ def run_demo(scn: Scenario, cycles: int, speed: float, state_dir: Path,
         "ecu_theta_rx": rec.theta_rx,
         "ecu_theta_rejected": rec.theta_rejected,
         "ecu_fallbacks": rec.fallbacks,
+        "ecu_lockstep_waits": ecu.lockstep_waits,
+        "ecu_lockstep_misses": ecu.lockstep_misses,
         "daemon": counters,
         "_trace": {"desired_mg": desired, "actual_mg": actual, "theta": np.array(rec.theta),
                    "fe_predicted": fe_pred[:len(actual)], "fe_measured": fe_meas[:len(actual)]},

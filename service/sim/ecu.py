@@ -61,14 +61,25 @@ class EcuSimulator:
     :param speed: time scale factor (10 = ten times faster than real time).
     :param theta_timeout_s: engine-time without a valid theta frame before falling back to 1.
     :param injection_fraction: when in the cycle the fuel is computed (0..1 of the cycle after IVC).
+    :param lockstep_s: if > 0, wait up to this long (wall time) before each injection for the theta
+        frame that answers the cycle (RC_Theta.CycleRef): deterministic closed loops on slow or
+        loaded machines, at the price of real-time fidelity.
+    :param min_timeout_wall_s: lower bound of the timeout in wall-clock seconds (the demo uses 0.25 s
+        so that scheduling hiccups of a loaded PC at high ``speed`` do not trigger the fallback).
     """
 
     def __init__(self, scn: Scenario, bus: can.BusABC, speed: float = 1.0, theta_timeout_s: float = 0.5,
-                 injection_fraction: float = 0.5, dbc_path: Path | None = None, learn_enable: bool = True) -> None:
+                 injection_fraction: float = 0.5, dbc_path: Path | None = None, learn_enable: bool = True,
+                 min_timeout_wall_s: float = 0.0, lockstep_s: float = 0.0) -> None:
         self.scn = scn
         self.bus = bus
         self.speed = speed
-        self.timeout = theta_timeout_s
+        # engine-time timeout; a floor in wall time keeps a loaded machine from faking a lost daemon
+        self.timeout = max(theta_timeout_s, min_timeout_wall_s * speed)
+        self.lockstep = lockstep_s
+        self.theta_ref: int | None = None
+        self.lockstep_waits = 0
+        self.lockstep_misses = 0
         self.inj_frac = injection_fraction
         self.db = cantools.database.load_file(str(dbc_path or bench_dbc_path()), strict=True)
         self.msgs = {n: self.db.get_message_by_name(n) for n in SENDS}
@@ -164,6 +175,7 @@ class EcuSimulator:
             return
         self.theta_rx = theta
         self.theta_valid_t = sim_t
+        self.theta_ref = int(d["CycleRef"]) if "CycleRef" in d else None
         self.record.theta_rx += 1
 
     # -- engine ------------------------------------------------------------------------------------
@@ -255,8 +267,33 @@ class EcuSimulator:
                     progress(k)
             elif kind == "inject":
                 k, t0, cycle_s = arg  # type: ignore[misc]
+                self._drain(wall0)  # behind schedule we did not wait: take what already arrived
+                if self.lockstep > 0 and self.record.theta_rx:
+                    self._await_theta(k, wall0)
                 self._inject_and_burn(k, t0, cycle_s)
         return self.record
+
+    def _await_theta(self, k: int, wall0: float) -> None:
+        """Lockstep: wait for the theta computed for cycle k (CycleRef == k mod 256)."""
+        if self.theta_ref == k & 0xFF:
+            return
+        self.lockstep_waits += 1
+        deadline = time.monotonic() + self.lockstep
+        while self.theta_ref != k & 0xFF:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                self.lockstep_misses += 1
+                return
+            msg = self.bus.recv(timeout=remaining)
+            if msg is not None:
+                self._receive(msg, (time.monotonic() - wall0) * self.speed)
+
+    def _drain(self, wall0: float) -> None:
+        while True:
+            msg = self.bus.recv(timeout=0.0)
+            if msg is None:
+                return
+            self._receive(msg, (time.monotonic() - wall0) * self.speed)
 
     def stop(self) -> None:
         self.stop_event.set()

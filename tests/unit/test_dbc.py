@@ -108,7 +108,7 @@ TYPICAL = {
     "ECU_Exhaust": {"ExhPressure": 142.5, "ExhTemp": 385.0, "EgrValvePos": 22.5},
     "LAMBDA_Status": {"Lambda": 2.97, "O2": 13.52, "SensorState": "Ready"},
     "BENCH_Control": {"LearnEnable": "Enabled", "BenchState": "SteadyPoint", "ResetLearning": "NoAction"},
-    "RC_Theta": {"Theta": 1.115, "Cell": 7, "ThetaValid": "Valid"},
+    "RC_Theta": {"Theta": 1.115, "Cell": 7, "ThetaValid": "Valid", "CycleRef": 42},
     "RC_Status": {
         "LearnState": "Learning",
         "FreezeReason": 0b0000_0100,
@@ -144,7 +144,7 @@ def test_railcal_raw_layout_examples(db):
     assert raw[2:4] == (4800).to_bytes(2, "little")  # 1200 rpm / 0.25
     assert raw[6:8] == (20000).to_bytes(2, "little")  # 20 mg / 0.001
     theta = db.get_message_by_name("RC_Theta")
-    raw = theta.encode({"CRC": 0, "Counter": 0, "Theta": 1.115, "Cell": 7, "ThetaValid": 1})
+    raw = theta.encode({"CRC": 0, "Counter": 0, "Theta": 1.115, "Cell": 7, "ThetaValid": 1, "CycleRef": 0})
     assert raw[2:4] == (11150).to_bytes(2, "little") and raw[4] == 7 and raw[5] == 1
 
 
