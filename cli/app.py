@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import typer
 
-from railcal.cli import check_config, criterion, demo, ecu_sim, install_service, run, simulate, tune
+from railcal.cli import (check_config, criterion, demo, dump_dbc, ecu_sim, install_service, monitor, plot, record,
+                         replay, run, simulate, status, tune)
 
 app = typer.Typer(
     name="railcal",
@@ -22,6 +23,12 @@ app.command("run")(run.command)
 app.command("ecu-sim")(ecu_sim.command)
 app.command("check-config")(check_config.command)
 app.command("install-service")(install_service.command)
+app.command("dump-dbc")(dump_dbc.command)
+app.command("replay")(replay.command)
+app.command("record")(record.command)
+app.command("monitor")(monitor.command)
+app.command("status")(status.command)
+app.command("plot")(plot.command)
 
 
 def main() -> None:  # console-script entry point

@@ -17,8 +17,11 @@ def command(
     dbc: Annotated[Optional[list[Path]], typer.Argument(help="DBC files (default: the bench DBC dbc/railcal.dbc)")] = None,
     json_flag: Annotated[bool, typer.Option("--json", help="print JSON instead of text")] = False,
 ) -> None:
-    """List every message (ID, length, cycle time, sender) and signal (start|length@order sign,
-    factor/offset, range, unit, values, comment) in DBC notation."""
+    """List the messages and signals of DBC files in DBC notation.
+
+    Per message: ID, name, length, cycle time, sender, comment. Per signal: start|length@order sign,
+    (factor,offset), [min|max], unit, value table, comment.
+    """
     paths = list(dbc) if dbc else [bench_dbc_path()]
     if json_flag:
         write_json(describe_files(paths), "-")

@@ -45,10 +45,10 @@ def command(
         bus.shutdown()
     if csv_out:
         with open(csv_out, "w") as f:
-            f.write("cycle,rpm,desired_mg,actual_mg,theta,theta_source,fe_true\n")
+            f.write("cycle,rpm,desired_mg,actual_mg,theta,theta_source,fe_true,wall_time\n")
             for k in range(len(rec.actual_mg)):
                 f.write(f"{k},{rec.rpm[k]:.2f},{rec.desired_mg[k]:.6f},{rec.actual_mg[k]:.6f},{rec.theta[k]:.5f},"
-                        f"{rec.source[k]},{rec.fe_true[k]:.7f}\n")
+                        f"{rec.source[k]},{rec.fe_true[k]:.7f},{rec.wall[k]:.6f}\n")
     if json_out and rec.actual_mg:
         import numpy as np
 

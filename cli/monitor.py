@@ -2,16 +2,15 @@
 
 from __future__ import annotations
 
-import signal
 import threading
 from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
 
-from railcal.cli.common import EXIT_FAIL, console, err_console, guarded, write_json
+from railcal.cli.common import EXIT_FAIL, console, guarded, write_json
 from railcal.config import load_config
-from railcal.diag import bus_section, open_bus
+from railcal.diag import bus_section, open_bus, sigterm_sets
 from railcal.diag.monitor import MonitorState, monitor, render
 
 
@@ -24,15 +23,28 @@ def command(
     json_flag: Annotated[bool, typer.Option("--json", help="no live view: print the final snapshot as JSON")] = False,
     refresh: Annotated[float, typer.Option(min=0.05, help="refresh period of the live view, s")] = 0.25,
 ) -> None:
-    """Inputs (DBC unit and SI, age, rate), measured vs predicted O2, theta, learning state, why learning
-    is frozen, rejected frames by reason. Exit 1 if no frame was received at all."""
+    """Live view of the bus as railcal sees it.
+
+    Inputs (DBC unit and SI, age, rate), measured vs predicted exhaust O2, theta, learning state, why
+    learning is frozen, rejected frames by reason. Exit 1 if no frame was received at all.
+    """
     cfg = load_config(config)
     bus_cfg = bus_section(cfg, interface, channel)
     state = MonitorState(cfg, config.parent)
     stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
     title = f"railcal monitor {bus_cfg.interface}:{bus_cfg.channel}"
     bus = open_bus(bus_cfg)
+    with sigterm_sets(stop):
+        snap = _run(bus, state, duration, json_flag, refresh, title, stop)
+    if json_flag:
+        write_json(snap, "-")
+    if snap["frames"] == 0:
+        typer.echo(f"no frame received on {bus_cfg.interface}:{bus_cfg.channel}", err=True)
+        raise typer.Exit(EXIT_FAIL)
+
+
+def _run(bus, state, duration, json_flag, refresh, title, stop) -> dict:
+    """The monitor loop, with a rich live view unless --json; closes the bus."""
     try:
         if json_flag:
             snap = monitor(bus, state, duration, stop=stop)
@@ -46,8 +58,4 @@ def command(
                 live.update(render(snap, title))
     finally:
         bus.shutdown()
-    if json_flag:
-        write_json(snap, "-")
-    if snap["frames"] == 0:
-        err_console.print(f"[bold red]no frame received[/] on {bus_cfg.interface}:{bus_cfg.channel}")
-        raise typer.Exit(EXIT_FAIL)
+    return snap

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import signal
 import threading
 from pathlib import Path
 from typing import Annotated, Optional
@@ -11,7 +10,7 @@ import typer
 
 from railcal.cli.common import EXIT_FAIL, err_console, guarded, write_json
 from railcal.config import load_config
-from railcal.diag import bus_section, open_bus
+from railcal.diag import bus_section, open_bus, sigterm_sets
 from railcal.diag.record import record
 
 
@@ -27,16 +26,32 @@ def command(
     json_out: Annotated[Optional[Path], typer.Option("--json", help="write the counters as JSON ('-' = stdout)")] = None,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="no progress display")] = False,
 ) -> None:
-    """Log every frame on the bus and one CSV row per engine cycle, until --duration, --cycles or Ctrl-C.
+    """Record a live bench run: every raw frame, and one CSV row per engine cycle.
+
+    Runs until --duration, --cycles or Ctrl-C/SIGTERM.
 
     Exit 1 if not a single frame was received.
     """
     cfg = load_config(config)
     bus_cfg = bus_section(cfg, interface, channel)
     stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
     bus = open_bus(bus_cfg)
     show = not quiet and err_console.is_terminal
+    with sigterm_sets(stop):
+        stats = _record(bus, cfg, config, log_out, csv_out, duration, cycles, stop, show)
+    if not quiet and str(json_out) != "-":
+        err_console.print(f"recorded {stats.frames} frames ({stats.theta_frames} RC_Theta, {stats.status_frames} "
+                          f"RC_Status) and {stats.rows} engine cycles in {stats.duration_s:g} s "
+                          f"on {bus_cfg.interface}:{bus_cfg.channel} -> {log_out}, {csv_out}", highlight=False,
+                          soft_wrap=True)
+    write_json({"log": str(log_out), "csv": str(csv_out), **stats.as_dict()}, json_out)
+    if stats.frames == 0:
+        typer.echo(f"no frame received on {bus_cfg.interface}:{bus_cfg.channel}", err=True)
+        raise typer.Exit(EXIT_FAIL)
+
+
+def _record(bus, cfg, config, log_out, csv_out, duration, cycles, stop, show):
+    """record() with a rich progress display on stderr when interactive; closes the bus."""
     try:
         if show:
             from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
@@ -56,11 +71,4 @@ def command(
             stats = record(bus, cfg, log_out, csv_out, duration, cycles, config.parent, stop)
     finally:
         bus.shutdown()
-    if not quiet and str(json_out) != "-":
-        err_console.print(f"recorded {stats.frames} frames ({stats.theta_frames} RC_Theta, {stats.status_frames} "
-                          f"RC_Status) and {stats.rows} engine cycles in {stats.duration_s:g} s "
-                          f"on {bus_cfg.interface}:{bus_cfg.channel} -> {log_out}, {csv_out}", highlight=False)
-    write_json({"log": str(log_out), "csv": str(csv_out), **stats.as_dict()}, json_out)
-    if stats.frames == 0:
-        err_console.print(f"[bold red]no frame received[/] on {bus_cfg.interface}:{bus_cfg.channel}")
-        raise typer.Exit(EXIT_FAIL)
+    return stats

@@ -7,7 +7,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from railcal.cli.common import EXIT_FAIL, console, err_console, guarded, summary_table, write_json
+from railcal.cli.common import EXIT_FAIL, console, guarded, summary_table, write_json
 from railcal.cli.simulate import fuel_rows
 from railcal.config import load_config
 from railcal.diag.replay import replay_log, trace_arrays, write_csv
@@ -22,7 +22,9 @@ def command(
     plot: Annotated[Optional[Path], typer.Option(help="write the paper's figures as PNG")] = None,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="no table")] = False,
 ) -> None:
-    """Run codec -> cycle assembler -> learner over the log's frames (frame timestamps, nothing sent).
+    """Run the calibrator offline over a recorded raw-frame log.
+
+    codec -> cycle assembler -> learner over the log's frames, with the frame timestamps; nothing is sent.
 
     The delivered fuel is not on the bus: it is ESTIMATED from the O2 error,
     m_est = m_des - e (m_ic + m_f)/lambda_s (SPEC 7), and the summary says so (fuel_is_estimate).
@@ -59,9 +61,9 @@ def command(
                              f"{summary['live_theta_final']:.4f} ({summary['live_theta_max_diff']:.1e})"))
             console.print(summary_table(f"replay {log.name}: {summary['cycles']} cycles", rows))
         if "log_truncated" in summary:
-            err_console.print(f"[yellow]warning:[/] log ends early: {summary['log_truncated']}")
+            typer.echo(f"warning: log ends early: {summary['log_truncated']}", err=True)
     write_json(summary, json_out)
     if not summary["cycles"]:
-        err_console.print(f"[bold red]no engine cycle[/] in {log} with this configuration "
-                          f"({summary['frames']} frames, {summary['frames_unknown']} with unknown IDs)")
+        typer.echo(f"no engine cycle in {log} with this configuration "
+                   f"({summary['frames']} frames, {summary['frames_unknown']} with unknown IDs)", err=True)
         raise typer.Exit(EXIT_FAIL)

@@ -7,7 +7,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from railcal.cli.common import EXIT_FAIL, EXIT_OK, EXIT_USAGE, console, err_console, guarded, summary_table, write_json
+from railcal.cli.common import EXIT_FAIL, EXIT_OK, EXIT_USAGE, console, guarded, summary_table, write_json
 from railcal.codec.dbcload import DbcSet
 from railcal.config import load_config
 from railcal.diag import DaemonFrames, bus_section, open_bus
@@ -24,9 +24,12 @@ def command(
     timeout: Annotated[float, typer.Option(min=0.05, help="listen this long for RC_Status and RC_Theta, s")] = 2.0,
     json_flag: Annotated[bool, typer.Option("--json", help="print JSON instead of tables")] = False,
 ) -> None:
-    """Learning state, freeze reasons, faults, theta (from RC_Status/RC_Theta) and the learned theta per
-    cell in the state directory. Exit 0 if a status frame was seen, 1 if the daemon is silent,
-    2 if the bus cannot be opened (the state directory is printed in every case)."""
+    """The running daemon's state, from its frames on the bus and its state directory.
+
+    Learning state, freeze reasons, faults, theta (RC_Status/RC_Theta) and the learned theta per cell
+    in the state directory (read only). Exit 0 if a status frame was seen, 1 if the daemon is silent,
+    2 if the bus cannot be opened (the state directory is printed in every case).
+    """
     cfg = load_config(config)
     bus_cfg = bus_section(cfg, interface, channel)
     frames = DaemonFrames.from_config(cfg, DbcSet.load(cfg.dbc_paths(config.parent)))
@@ -70,6 +73,6 @@ def command(
         srows += [("problem", p) for p in s["problems"]]
         console.print(summary_table("learned state", srows))
     if bus_error:
-        err_console.print(f"[bold red]error:[/] {bus_error}", highlight=False)
+        typer.echo(f"error: {bus_error}", err=True)
         raise typer.Exit(EXIT_USAGE)
     raise typer.Exit(EXIT_OK if report["daemon_running"] else EXIT_FAIL)

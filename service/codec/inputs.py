@@ -98,6 +98,7 @@ class InputCodec:
         self.unknown_frames = 0
         by_msg: dict[int, FrameDecoder] = {}
         self._j1939: list[tuple[int, FrameDecoder]] = []
+        j1939_decs: list[FrameDecoder] = []
         for name, spec in cfg.inputs.items():
             dim, _, (lo, hi), rate = INPUTS[name]
             if spec.value is not None:
@@ -107,7 +108,10 @@ class InputCodec:
                     v = Channel(name, "", Linear(1.0), lo, hi, None, 0.0, "lambda").convert(v)
                 self.fixed[name] = v
                 continue
-            msg = self.dbcs.message(spec.message, spec.dbc)  # type: ignore[arg-type]
+            try:
+                msg = self.dbcs.message(spec.message, spec.dbc)  # type: ignore[arg-type]
+            except ConfigError as exc:
+                raise ConfigError(f"inputs.{name}.message: {exc}") from None
             try:
                 sig = msg.get_signal_by_name(spec.signal)
             except KeyError:
@@ -119,6 +123,8 @@ class InputCodec:
                 conv = to_si(unit, dim, spec.relative, spec.ambient_pa)
             except ConfigError as exc:
                 raise ConfigError(f"inputs.{name}.unit: DBC signal {msg.name}.{sig.name}: {exc}") from None
+            if spec.j1939 and not msg.is_extended_frame:
+                raise ConfigError(f"inputs.{name}.j1939: {msg.name} is not a 29-bit message")
             timeout = spec.timeout_ms / 1000.0 if spec.timeout_ms else 5.0 * (msg.cycle_time or 100) / 1000.0
             ch = Channel(name, sig.name, conv, spec.min if spec.min is not None else lo,
                          spec.max if spec.max is not None else hi,
@@ -128,20 +134,22 @@ class InputCodec:
             dec = by_msg.get(id(msg))
             if dec is None:
                 dec = FrameDecoder(msg, [])
-                layout = layout_from_message(msg) if msg.frame_id <= 0xFFFF else None
+                try:
+                    layout = layout_from_message(msg) if msg.frame_id <= 0xFFFF else None
+                except ValueError as exc:
+                    raise ConfigError(f"inputs.{name}: {msg.name} has CRC/Counter signals that do not fit "
+                                      f"E2E profile 1: {exc}") from None
                 if layout is not None:
                     dec.e2e = E2EChecker(layout)
                     dec.e2e_sm = E2EStateMachine()
                 by_msg[id(msg)] = dec
-                if spec.j1939:
-                    if not msg.is_extended_frame:
-                        raise ConfigError(f"inputs.{name}.j1939: {msg.name} is not a 29-bit message")
-                    self._j1939.append((msg.frame_id & J1939_PGN_MASK, dec))
+            if spec.j1939 and dec not in j1939_decs:
+                j1939_decs.append(dec)
+                self._j1939.append((msg.frame_id & J1939_PGN_MASK, dec))
             dec.channels.append(ch)
         self.decoders: dict[tuple[int, bool], FrameDecoder | None] = {}
-        j1939_decs = {id(d) for _, d in self._j1939}
         for dec in by_msg.values():
-            if id(dec) not in j1939_decs:
+            if dec not in j1939_decs:
                 self.decoders[(dec.message.frame_id, dec.message.is_extended_frame)] = dec
 
     # -- subscriptions -----------------------------------------------------------------------------

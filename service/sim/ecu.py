@@ -49,10 +49,13 @@ class EcuRecord:
     source: list[int] = field(default_factory=list)
     rpm: list[float] = field(default_factory=list)
     fe_true: list[float] = field(default_factory=list)
+    wall: list[float] = field(default_factory=list)
+    """wall-clock time (epoch s) of each cycle's injection"""
     frames_tx: int = 0
     theta_rx: int = 0
     theta_rejected: int = 0
     fallbacks: int = 0
+    rx_errors: int = 0
 
 
 class EcuSimulator:
@@ -207,6 +210,7 @@ class EcuSimulator:
         r.source.append(src)
         r.rpm.append(p.speed_rpm)
         r.fe_true.append(f_e)
+        r.wall.append(time.time())
 
     def initialise(self) -> None:
         """Engine at the steady state of the first point; lambda sensor settled."""
@@ -245,9 +249,9 @@ class EcuSimulator:
                 remaining = (wall0 + t / self.speed) - time.monotonic()
                 if remaining <= 0:
                     break
-                msg = self.bus.recv(timeout=remaining)
+                msg = self._recv(timeout=remaining)
                 if msg is not None:
-                    self._receive(msg, (time.monotonic() - wall0) * self.speed)
+                    self._receive(msg, min((time.monotonic() - wall0) * self.speed, t))
             if kind == "frame":
                 name, period = arg  # type: ignore[misc]
                 self.send(name)
@@ -267,14 +271,18 @@ class EcuSimulator:
                     progress(k)
             elif kind == "inject":
                 k, t0, cycle_s = arg  # type: ignore[misc]
-                self._drain(wall0)  # behind schedule we did not wait: take what already arrived
+                self._drain(t)  # behind schedule we did not wait: take what already arrived
                 if self.lockstep > 0 and self.record.theta_rx:
-                    self._await_theta(k, wall0)
+                    self._await_theta(k, t)
                 self._inject_and_burn(k, t0, cycle_s)
         return self.record
 
-    def _await_theta(self, k: int, wall0: float) -> None:
-        """Lockstep: wait for the theta computed for cycle k (CycleRef == k mod 256)."""
+    def _await_theta(self, k: int, t: float) -> None:
+        """Lockstep: wait for the theta computed for cycle k (CycleRef == k mod 256).
+
+        Reception is stamped with the engine time ``t`` of the event being processed: when the
+        simulator runs behind its schedule, wall-clock stamps would lie in its future and hide a
+        daemon that stopped."""
         if self.theta_ref == k & 0xFF:
             return
         self.lockstep_waits += 1
@@ -284,16 +292,27 @@ class EcuSimulator:
             if remaining <= 0:
                 self.lockstep_misses += 1
                 return
-            msg = self.bus.recv(timeout=remaining)
+            msg = self._recv(timeout=remaining)
             if msg is not None:
-                self._receive(msg, (time.monotonic() - wall0) * self.speed)
+                self._receive(msg, t)
 
-    def _drain(self, wall0: float) -> None:
+    def _recv(self, timeout: float) -> can.Message | None:
+        """Receive, surviving a bus that is down for a while (as an ECU keeps running)."""
+        try:
+            return self.bus.recv(timeout=timeout)
+        except (can.CanError, OSError) as exc:
+            self.record.rx_errors += 1
+            if self.record.rx_errors == 1 or self.record.rx_errors % 100 == 0:
+                log.warning("ecu-sim receive failed", extra={"error": str(exc), "count": self.record.rx_errors})
+            time.sleep(min(timeout, 0.05))
+            return None
+
+    def _drain(self, t: float) -> None:
         while True:
-            msg = self.bus.recv(timeout=0.0)
+            msg = self._recv(timeout=0.0)
             if msg is None:
                 return
-            self._receive(msg, (time.monotonic() - wall0) * self.speed)
+            self._receive(msg, t)
 
     def stop(self) -> None:
         self.stop_event.set()

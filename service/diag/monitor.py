@@ -1,0 +1,321 @@
+"""Live view of the bus as railcal sees it: inputs, O2 error, theta, learning state and why it is frozen.
+
+:class:`MonitorState` is fed frame by frame (no terminal needed, so it is testable offline) and
+gives a JSON-ready :meth:`~MonitorState.snapshot`; :func:`render` turns a snapshot into rich tables
+for ``rich.live.Live``. The inputs go through railcal's own ``InputCodec`` (E2E, range and rate
+checks), so a value shown here is a value the daemon would accept, and every refusal is counted by
+reason. The daemon's side comes from its ``RC_Theta`` and ``RC_Status`` frames:
+predicted O2 = measured O2 - ``RC_Status.LastError``, frozen-because = ``FreezeReason`` bits.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import can
+
+from railcal.codec.inputs import InputCodec
+from railcal.config import INPUTS, DaemonConfig
+from railcal.diag import DaemonFrames
+
+SI_UNITS = {"speed": "rpm", "mass": "kg", "pressure": "Pa", "temperature": "K", "ratio": "frac (mass)",
+            "count": "", "time": "s"}
+
+
+@dataclass
+class InputView:
+    """One mapped input as last seen."""
+
+    name: str
+    message: str
+    signal: str
+    unit: str
+    si_unit: str
+    value: float | None = None
+    """decoded physical value, in the DBC's unit (or the configured ``unit``)"""
+    value_si: float | None = None
+    last_time: float | None = None
+    frames: int = 0
+    first_time: float | None = None
+    times: deque = field(default_factory=lambda: deque(maxlen=4096))
+
+    def rate(self, now: float, window: float) -> float:
+        """Accepted values per second over the last ``window`` seconds (frames/s of this signal)."""
+        while self.times and self.times[0] < now - window:
+            self.times.popleft()
+        if not self.times:
+            return 0.0
+        span = min(window, now - self.first_time) if self.first_time is not None else window
+        return len(self.times) / span if span > 1e-3 else 0.0
+
+
+class MonitorState:
+    """Everything the monitor shows, updated per frame.
+
+    :param cfg: the daemon configuration (inputs, DBC, output messages).
+    :param rate_window_s: window of the per-input rate.
+    """
+
+    def __init__(self, cfg: DaemonConfig, base_dir: Path | None = None, rate_window_s: float = 2.0) -> None:
+        self.cfg = cfg
+        self.codec = InputCodec(cfg, base_dir)
+        self.daemon = DaemonFrames.from_config(cfg, self.codec.dbcs)
+        self.window = rate_window_s
+        self.inputs: dict[str, InputView] = {}
+        for name in INPUTS:
+            ch = self.codec.channels.get(name)
+            if ch is None:
+                continue
+            spec = cfg.inputs[name]
+            msg = self.codec.dbcs.message(spec.message, spec.dbc)  # type: ignore[arg-type]
+            sig = msg.get_signal_by_name(ch.signal)
+            self.inputs[name] = InputView(name, msg.name, ch.signal, spec.unit or sig.unit or "",
+                                          SI_UNITS[INPUTS[name][0]])
+        self.frames = 0
+        self.error_frames = 0
+        self.first_time: float | None = None
+        self.last_time: float | None = None
+
+    def feed(self, msg: can.Message, t: float | None = None) -> None:
+        """One received frame. ``t``: receive time for ages and rates (default: the frame timestamp;
+        pass the wall clock for interfaces whose timestamps are not Unix time)."""
+        t = msg.timestamp if t is None else t
+        self.frames += 1
+        if self.first_time is None:
+            self.first_time = t
+        self.last_time = t
+        if msg.is_error_frame:
+            self.error_frames += 1
+            return
+        if self.daemon.feed(msg, t) is not None:
+            return
+        accepted = self.codec.decode(msg)
+        if not accepted:
+            return
+        dec = self.codec.lookup(msg.arbitration_id, msg.is_extended_id)
+        try:
+            phys = dec.message.decode(bytes(msg.data), decode_choices=False) if dec is not None else {}
+        except Exception:  # cannot happen after an accepted decode; a display must not die of it
+            phys = {}
+        for ch, v in accepted:
+            iv = self.inputs.get(ch.name)
+            if iv is None:
+                continue
+            raw = phys.get(ch.signal)
+            iv.value = None if raw is None else float(raw)
+            iv.value_si = v
+            iv.last_time = t
+            iv.frames += 1
+            if iv.first_time is None:
+                iv.first_time = t
+            iv.times.append(t)
+
+    def snapshot(self, now: float | None = None) -> dict:
+        """The current picture; ``now`` defaults to the time of the last frame."""
+        if now is None:
+            now = self.last_time if self.last_time is not None else time.time()
+        inputs = {}
+        for name, iv in self.inputs.items():
+            inputs[name] = {
+                "message": iv.message, "signal": iv.signal, "value": iv.value, "unit": iv.unit,
+                "value_si": iv.value_si, "si_unit": iv.si_unit,
+                "age_s": None if iv.last_time is None else round(max(now - iv.last_time, 0.0), 4),
+                "rate_hz": round(iv.rate(now, self.window), 2), "frames": iv.frames,
+                "stale": iv.last_time is None or now - iv.last_time > self.codec.channels[name].timeout_s,
+            }
+        th, st = self.daemon.theta, self.daemon.status
+        meas = self.inputs["exhaust_o2"].value_si if "exhaust_o2" in self.inputs else self.codec.fixed.get("exhaust_o2")
+        err = st.last_error if st is not None and math.isfinite(st.last_error) else None
+        o2 = {"measured": meas, "predicted": None if meas is None or err is None else meas - err, "error": err}
+        theta = None if th is None else {"theta": th.theta, "cell": th.cell, "valid": th.valid,
+                                         "age_s": round(max(now - th.time, 0.0), 4)}
+        status = None
+        if st is not None:
+            status = st.as_dict()
+            status["age_s"] = round(max(now - st.time, 0.0), 4)
+        rej = self.codec.rejections
+        return {
+            "time": now,
+            "elapsed_s": round(now - self.first_time, 3) if self.first_time is not None else 0.0,
+            "frames": self.frames,
+            "frames_unknown": self.codec.unknown_frames,
+            "error_frames": self.error_frames,
+            "inputs": inputs,
+            "fixed_inputs": dict(self.codec.fixed),
+            "e2e_trusted": self.codec.e2e_trusted(),
+            "o2": o2,
+            "theta": theta,
+            "status": status,
+            "daemon_frames": {"theta": self.daemon.theta_frames, "status": self.daemon.status_frames,
+                              "crc_errors": self.daemon.crc_errors},
+            "rejections": {"total": rej.total, "by_reason": dict(sorted(rej.by_reason.items())),
+                           "by_input": dict(sorted(rej.by_input.items()))},
+        }
+
+
+def _v(x: float | None, spec: str = ".6g") -> str:
+    return "–" if x is None else format(x, spec)
+
+
+def render(snap: dict, title: str = "railcal monitor"):
+    """A rich renderable of a :meth:`MonitorState.snapshot`."""
+    from rich.console import Group
+    from rich.table import Table
+    from rich.text import Text
+
+    head = Text(f"{title}   {snap['frames']} frames in {snap['elapsed_s']:.1f} s   "
+                f"unknown IDs {snap['frames_unknown']}   error frames {snap['error_frames']}", style="bold")
+    t = Table(title="inputs (after railcal's E2E / range / rate checks)", title_justify="left")
+    for col, just in (("input", "left"), ("message.signal", "left"), ("value", "right"), ("unit", "left"),
+                      ("SI", "right"), ("SI unit", "left"), ("age", "right"), ("rate", "right")):
+        t.add_column(col, justify=just)
+    for name, i in snap["inputs"].items():
+        age = "never" if i["age_s"] is None else f"{i['age_s'] * 1000:.0f} ms"
+        style = "red" if i["stale"] else None
+        t.add_row(name, f"{i['message']}.{i['signal']}", _v(i["value"]), i["unit"], _v(i["value_si"]), i["si_unit"],
+                  age, f"{i['rate_hz']:.1f}/s", style=style)
+    for name, v in snap["fixed_inputs"].items():
+        t.add_row(name, "(fixed)", "", "", _v(v), "", "", "", style="dim")
+
+    c = Table(title="calibrator (from RC_Theta / RC_Status)", title_justify="left", show_header=False)
+    c.add_column("what")
+    c.add_column("value")
+    o2 = snap["o2"]
+    c.add_row("exhaust O2 measured", _v(o2["measured"], ".5f"))
+    c.add_row("exhaust O2 predicted", _v(o2["predicted"], ".5f"))
+    c.add_row("error (measured - model)", _v(o2["error"], "+.5f"))
+    th = snap["theta"]
+    c.add_row("theta", "no RC_Theta seen" if th is None else
+              f"{th['theta']:.4f}  cell {th['cell']}  {'valid' if th['valid'] else 'HOLD/INVALID'}  "
+              f"({th['age_s'] * 1000:.0f} ms ago)")
+    st = snap["status"]
+    if st is None:
+        c.add_row("learning", "no RC_Status seen (daemon silent?)", style="red")
+    else:
+        c.add_row("learning", f"{st['learn_state']}  iteration {st['iteration']}  ({st['age_s'] * 1000:.0f} ms ago)")
+        c.add_row("frozen because", ", ".join(st["freeze"]) or "not frozen", style="yellow" if st["freeze"] else None)
+        c.add_row("faults", ", ".join(st["faults"]) or "none", style="red" if st["faults"] else None)
+    untrusted = [m for m, ok in snap["e2e_trusted"].items() if not ok]
+    c.add_row("E2E not trusted", ", ".join(untrusted) or "none", style="red" if untrusted else None)
+
+    r = Table(title=f"rejected frames: {snap['rejections']['total']}", title_justify="left")
+    r.add_column("reason")
+    r.add_column("count", justify="right")
+    for reason, n in snap["rejections"]["by_reason"].items():
+        r.add_row(reason, str(n))
+    for who, n in snap["rejections"]["by_input"].items():
+        r.add_row(f"  {who}", str(n), style="dim")
+    return Group(head, t, c, r)
+
+
+def monitor(bus: can.BusABC, state: MonitorState, duration_s: float | None = None, on_refresh=None,
+            refresh_s: float = 0.25, stop=None) -> dict:
+    """Feed ``state`` from ``bus`` until ``duration_s`` (or ``stop``/Ctrl-C); ``on_refresh(snapshot)``
+    is called every ``refresh_s``. Returns the final snapshot."""
+    t_end = time.monotonic() + duration_s if duration_s else None
+    next_refresh = 0.0
+    try:
+        while stop is None or not stop.is_set():
+            now_m = time.monotonic()
+            if t_end is not None and now_m >= t_end:
+                break
+            msg = bus.recv(timeout=0.05 if t_end is None else max(0.0, min(0.05, t_end - now_m)))
+            if msg is not None:
+                state.feed(msg, time.time())
+            if on_refresh is not None and now_m >= next_refresh:
+                next_refresh = now_m + refresh_s
+                on_refresh(state.snapshot(time.time()))
+    except KeyboardInterrupt:
+        pass
+    return state.snapshot(time.time())
+
+
+# -- railcal status: one look at the daemon (bus + state directory) ---------------------------------
+
+def listen_daemon(bus: can.BusABC, frames: DaemonFrames, timeout_s: float) -> float:
+    """Listen until both an RC_Status and an RC_Theta frame were seen, or ``timeout_s``.
+
+    Returns the seconds listened. Frame times are the receive wall clock.
+    """
+    t0 = time.monotonic()
+    end = t0 + timeout_s
+    while True:
+        now = time.monotonic()
+        if now >= end or (frames.status is not None and frames.theta is not None):
+            break
+        msg = bus.recv(timeout=min(0.05, end - now))
+        if msg is not None:
+            frames.feed(msg, time.time())
+    return time.monotonic() - t0
+
+
+def _iso(t: float) -> str:
+    from datetime import datetime, timezone
+
+    return datetime.fromtimestamp(t, tz=timezone.utc).astimezone().isoformat(timespec="seconds")
+
+
+def read_state_dir(directory: Path, cycles_per_iteration: int | None = None) -> dict:
+    """The daemon's learned state, read-only.
+
+    Same verification as :meth:`railcal.daemon.state.StateStore.load` (both generations checked,
+    SHA-256 over the canonical body, the newest valid one wins) but a corrupt generation is only
+    reported, never moved aside: a status probe must not change the running daemon's directory.
+    Learned theta per cell = 1 + mean of the stored dtheta pattern (what the daemon restores).
+    """
+    from railcal.daemon.state import SLOTS, decode_state
+
+    d = Path(directory)
+    out: dict = {"directory": str(d), "exists": d.is_dir(), "generations": [], "problems": [], "used": None,
+                 "cells": {}}
+    valid = []
+    for name in SLOTS:
+        p = d / name
+        gen: dict = {"file": name, "present": p.exists()}
+        if p.exists():
+            try:
+                st = decode_state(p.read_bytes())
+                gen.update({"valid": True, "seq": st.seq, "saved_at": _iso(st.saved_at)})
+                valid.append((st.seq, name, st))
+            except PermissionError as exc:
+                gen["valid"] = False
+                out["problems"].append(f"{name}: cannot read: {exc.strerror} (run as the daemon's user or root)")
+            except Exception as exc:  # any damage (even valid JSON that is not an object) is a finding, not a crash
+                gen["valid"] = False
+                out["problems"].append(f"{name}: {type(exc).__name__}: {exc}")
+        out["generations"].append(gen)
+    if not out["exists"]:
+        out["problems"].append(f"{d}: no such directory (the daemon has not saved yet, or another state.directory)")
+    elif not valid:
+        out["problems"].append("no valid state generation: the daemon starts from theta = 1")
+    if valid:
+        valid.sort()
+        seq, name, st = valid[-1]
+        out.update({"used": name, "seq": seq, "saved_at": _iso(st.saved_at), "saved_at_unix": st.saved_at,
+                    "age_s": round(time.time() - st.saved_at, 1), "cycles_per_iteration": st.cycles_per_iteration,
+                    "offsets": st.offsets})
+        out["cells"] = {str(c): {"theta": 1.0 + sum(pat) / len(pat), "iterations": st.iterations.get(c, 0),
+                                 "pattern_dtheta": pat}
+                        for c, pat in sorted(st.cells.items())}
+        if cycles_per_iteration is not None and st.cycles_per_iteration != cycles_per_iteration:
+            out["problems"].append(f"stored cycles_per_iteration {st.cycles_per_iteration} != configured "
+                                   f"{cycles_per_iteration}: the daemon ignores this state")
+    return out
+
+
+def status_report(frames: DaemonFrames, listened_s: float, state: dict) -> dict:
+    """JSON of ``railcal status``: what the bus said, and the state directory."""
+    now = time.time()
+    th, st = frames.theta, frames.status
+    bus: dict = {"listened_s": round(listened_s, 3), "status_seen": st is not None, "theta_seen": th is not None,
+                 "crc_errors": frames.crc_errors}
+    if st is not None:
+        bus.update(st.as_dict())
+        bus["status_age_s"] = round(now - st.time, 3)
+    if th is not None:
+        bus.update({"theta": th.theta, "cell": th.cell, "theta_valid": th.valid, "theta_age_s": round(now - th.time, 3)})
+    return {"daemon_running": st is not None, "bus": bus, "state": state}

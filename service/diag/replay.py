@@ -1,0 +1,380 @@
+"""Offline replay: run the calibrator over a recorded raw-frame log, as the daemon would have.
+
+Frames come from any log python-can reads (``can.LogReader``: BLF, ASC, candump ``-l`` .log, CSV,
+TRC, ...). Each frame goes through exactly the daemon's chain, with the frame timestamps as time:
+``InputCodec.decode`` -> ``CycleAssembler.update`` (and ``tick`` for speed-delimited cycles) ->
+``Learner.cycle`` (with the E2E trust of the protected inputs, as the daemon computes it). Nothing is
+sent and no state directory is read or written: the learner starts from theta = 1.
+
+The fuel actually delivered is not on the bus, so it is **estimated** from the O2 error with the
+static sensitivity of the model (SPEC 7, dF_e/dm_f = -lambda_s/(m_ic + m_f))::
+
+    m_est(k) = m_des(k) - e(k) (m_ic + m_f) / lambda_s        e(k) = F_e,meas(k) - F^_e(k)
+
+(more fuel than desired leaves less O2 than predicted: e < 0 and m_est > m_des). m_ic is the
+intake-to-cylinder mass of the model at the cycle's signals. The fuel injected in cycle k shows in
+the error 1 + ``model.sensor_delay_cycles`` cycles later, so cycle k's ``estimated_mg`` is computed
+from that later error (the last 1 + delay cycles of a log have none). The estimate carries the
+lambda sensor's noise and any model error (on paper case 1 it reads about 0.1 mg, 0.5 %, high
+against the simulator's truth); the summary says it is one (``fuel_is_estimate: true``).
+
+If the log also holds the running daemon's own ``RC_Theta`` frames, the theta it sent for each
+cycle is compared with the replayed one (``live_theta_max_diff``): a replay of the daemon's own
+input must reproduce it to the frame resolution.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Iterable
+
+import can
+import numpy as np
+
+from railcal.codec.inputs import InputCodec
+from railcal.config import DaemonConfig
+from railcal.daemon.assembler import CycleAssembler
+from railcal.daemon.guard import Freeze
+from railcal.daemon.learner import CycleResult, Learner
+from railcal.diag import DaemonFrames
+from railcal.errors import ConfigError
+from railcal.numerics.constants import LAMBDA_S
+from railcal.numerics.criterion import SensorDynamics, evaluate
+from railcal.numerics.o2model import coefficients
+from railcal.sim.metrics import fuel_summary
+
+CSV_COLUMNS = ("cycle", "time", "rpm", "desired_mg", "estimated_mg", "theta", "fe_predicted", "fe_measured",
+               "error", "learning", "freeze", "freeze_reasons", "cell")
+"""Replay CSV columns: ``time`` is s since the first frame of the log; ``freeze`` the FreezeReason
+bit mask, ``freeze_reasons`` its names joined by ``|``."""
+
+
+@dataclass(slots=True)
+class ReplayRow:
+    """One replayed engine cycle."""
+
+    cycle: int
+    time: float
+    rpm: float
+    desired_mg: float
+    estimated_mg: float
+    theta: float
+    fe_predicted: float
+    fe_measured: float
+    error: float
+    learning: bool
+    freeze: int
+    cell: int
+    counter: int | None = None
+    """the ECU's cycle counter of this cycle (counter-delimited cycles)"""
+    live_theta: float = math.nan
+    """theta the daemon sent for this cycle (from the log's RC_Theta frames), if present"""
+
+
+def _f(x: float | None) -> float:
+    return math.nan if x is None else float(x)
+
+
+def estimate_fuel_kg(m_des: float, error: float | None, m_ic: float | None) -> float:
+    """Delivered fuel estimated from the O2 error: m_des - e (m_ic + m_des)/lambda_s (kg); NaN without an error."""
+    if error is None or m_ic is None or not math.isfinite(error):
+        return math.nan
+    return m_des - error * (m_ic + m_des) / LAMBDA_S
+
+
+class Replayer:
+    """The daemon's input chain and learner, fed frame by frame from a log.
+
+    :param cfg: the daemon configuration the log was recorded with (inputs, model, learning, guard).
+    :param base_dir: where relative DBC paths of ``cfg`` are resolved.
+    """
+
+    def __init__(self, cfg: DaemonConfig, base_dir: Path | None = None) -> None:
+        self.cfg = cfg
+        self.codec = InputCodec(cfg, base_dir)
+        self.assembler = CycleAssembler({n: c.timeout_s for n, c in self.codec.channels.items()},
+                                        self.codec.fixed, cfg.cycle.source)
+        self.learner = Learner(cfg)
+        self.protected = [d.message.name for d in self.codec._all() if d.e2e_sm is not None]
+        self.lag = 1 + cfg.model.sensor_delay_cycles
+        """cycles from an injection to the O2 error it causes (eq 39's 'n+1' plus the sensor delay)"""
+        self.live = DaemonFrames.from_config(cfg, self.codec.dbcs)
+        self.rows: list[ReplayRow] = []
+        self.frames = 0
+        self.error_frames = 0
+        self.t0: float | None = None
+        self.t_last: float | None = None
+        self.freeze_counts: dict[str, int] = {}
+        self.last_masses_m_ic: float | None = None
+        self.truncated: str | None = None
+        """why reading stopped early (a damaged log), if it did"""
+
+    # -- per frame ---------------------------------------------------------------------------------
+    def _trusted(self) -> bool:
+        if not self.protected:
+            return True
+        t = self.codec.e2e_trusted()
+        return all(t.get(n, False) for n in self.protected)
+
+    def feed(self, msg: can.Message) -> None:
+        """Process one logged frame (any ID; railcal's own frames are only compared, never learned from)."""
+        self.frames += 1
+        t = msg.timestamp
+        if self.t0 is None:
+            self.t0 = t
+        self.t_last = t
+        if msg.is_error_frame:
+            self.error_frames += 1
+            return
+        if self.live.kind(msg) is not None:  # the daemon's own output: compared, never learned from
+            if self.live.feed(msg) == "theta" and self.rows:
+                self._live_theta(self.live.theta)  # type: ignore[arg-type]
+            return
+        for ch, value in self.codec.decode(msg):
+            sample = self.assembler.update(ch.name, value, t)
+            if sample is not None:
+                self._cycle(sample)
+        sample = self.assembler.tick(t)  # speed-delimited cycles (no-op with a cycle counter)
+        if sample is not None:
+            self._cycle(sample)
+
+    def _live_theta(self, th) -> None:
+        """Attribute a logged RC_Theta to its cycle: by CycleRef (the cycle counter's low byte it
+        answers) when the DBC has it, else to the last closed cycle."""
+        if th.cycle_ref is None:
+            self.rows[-1].live_theta = th.theta
+            return
+        for row in reversed(self.rows[-8:]):  # the daemon's CycleRef: the closing counter, else its cycle index
+            if (row.counter if row.counter is not None else row.cycle) & 0xFF == th.cycle_ref:
+                row.live_theta = th.theta
+                return
+
+    def _cycle(self, sample) -> None:
+        res: CycleResult = self.learner.cycle(sample, self._trusted())
+        for name in Freeze.describe(res.freeze):
+            self.freeze_counts[name] = self.freeze_counts.get(name, 0) + 1
+        v = sample.values
+        m_des = v.get("fuel_desired", math.nan)
+        masses = self.learner.model.masses if self.learner.model_valid else None
+        m_ic = masses.m_ic if masses is not None else None
+        if m_ic is not None:
+            self.last_masses_m_ic = m_ic
+        self.rows.append(ReplayRow(
+            res.index, sample.time - (self.t0 or 0.0), _f(v.get("engine_speed")), m_des * 1e6, math.nan, res.theta,
+            _f(res.fe_predicted), _f(res.fe_measured), _f(res.error), res.learning, res.freeze, res.cell,
+            sample.counter))
+        k = len(self.rows) - 1 - self.lag  # this error shows the fuel burnt ``lag`` cycles ago
+        if k >= 0:
+            m_des_k = self.rows[k].desired_mg * 1e-6
+            self.rows[k].estimated_mg = estimate_fuel_kg(m_des_k, res.error, m_ic) * 1e6
+
+    # -- result ------------------------------------------------------------------------------------
+    def summary(self, log: str | Path | None = None) -> dict:
+        """The ``railcal simulate`` summary keys (fuel from the estimate), plus replay counters."""
+        rows = self.rows
+        n = len(rows)
+        cpi = self.cfg.learning.cycles_per_iteration
+        learning = np.array([r.learning for r in rows], dtype=bool)
+        first = int(np.argmax(learning)) if learning.any() else n
+        desired = np.array([r.desired_mg for r in rows], dtype=float)
+        est = np.array([r.estimated_mg for r in rows], dtype=float)
+        theta = np.array([r.theta for r in rows], dtype=float)
+        s: dict = {"log": str(log) if log is not None else None, "fuel_is_estimate": True}
+        if n:
+            s.update(_fuel_summary(desired, est, first, cpi))
+        else:
+            s.update({k: math.nan for k in ("desired_fuel_mg", "fuel_mg_before", "fuel_mg_after",
+                                            "fuel_error_pct_after")})
+            s.update({"cycles_to_1pct": -1, "cycles_to_0_5pct": -1})
+        st = self.learner.settings
+        s.update({
+            "cycles": n,
+            "activation_cycle": first,
+            "learning_cycles": int(learning.sum()),
+            "gains": [st.learning_gain, st.compensation_gain],
+            "lead": st.lead,
+            "theta_final": float(theta[-1]) if n else math.nan,
+            "theta_mean_last_iteration": float(np.mean(theta[-cpi:])) if n else math.nan,
+            "theta_by_cell": {str(c): e.mean_theta() for c, e in sorted(self.learner.cells.items())},
+        })
+        s.update(self._criterion())
+        live = np.array([r.live_theta for r in rows], dtype=float)
+        seen = np.isfinite(live)
+        c = self.codec
+        s.update({
+            "frames": self.frames,
+            "frames_decoded": sum(d.frames for d in c._all()),
+            "frames_rejected": c.rejections.total,
+            "rejected_by_reason": dict(sorted(c.rejections.by_reason.items())),
+            "rejected_by_input": dict(sorted(c.rejections.by_input.items())),
+            "frames_unknown": c.unknown_frames,
+            "error_frames": self.error_frames,
+            "missed_cycles": self.assembler.missed_cycles,
+            "model_rejections": self.learner.model_rejections,
+            "freeze_counts": dict(sorted(self.freeze_counts.items())),
+            "duration_s": round((self.t_last or 0.0) - (self.t0 or 0.0), 6),
+            "live_theta_frames": self.live.theta_frames,
+            "live_status_frames": self.live.status_frames,
+            "live_theta_final": self.live.theta.theta if self.live.theta else None,
+            "live_theta_max_diff": float(np.max(np.abs(live[seen] - theta[seen]))) if seen.any() else None,
+        })
+        if self.truncated:
+            s["log_truncated"] = self.truncated
+        return s
+
+    def _criterion(self) -> dict:
+        """Criterion (54') at the last modelled operating point, gamma = m_des / theta learned."""
+        rows = [r for r in self.rows if math.isfinite(r.fe_predicted)]
+        m = self.learner.model.masses
+        if not rows or m is None or self.last_masses_m_ic is None:
+            return {}
+        r = rows[-1]
+        m_f = r.desired_mg * 1e-6
+        if not m_f > 0:
+            return {}
+        try:
+            c = coefficients(m, m_f, self.cfg.learning.closure, self.learner.geom.exhaust_events_per_step)
+        except ValueError:
+            return {}
+        mc = self.cfg.model
+        sensor = None
+        if mc.sensor_delay_cycles or mc.sensor_lag_s:
+            sensor = SensorDynamics.from_time_constant(mc.sensor_delay_cycles, mc.sensor_lag_s, 120.0 / r.rpm)
+        theta = self.learner.eilc(r.cell).mean_theta()
+        st = self.learner.settings
+        res = evaluate(c, m_f / theta, st.learning_gain, st.compensation_gain, st.lead, sensor)
+        return {"criterion_max_rho": res.max_rho, "criterion_w_at_max": res.w_at_max,
+                "criterion_margin": res.margin, "criterion_inner_loop_stable": res.inner_loop_stable,
+                "criterion_holds": res.holds}
+
+
+def _fuel_summary(desired: np.ndarray, est: np.ndarray, activation: int, window: int) -> dict:
+    """fuel_summary on the estimate; windows holding cycles without an estimate use the others."""
+    s = fuel_summary(desired, est, activation, window=window)
+    n = len(est)
+    lo = min(20, max(activation - 1, 0))
+    if not math.isfinite(s["fuel_mg_before"]) and activation > lo and np.isfinite(est[lo:activation]).any():
+        s["fuel_mg_before"] = float(np.nanmean(est[lo:activation]))
+    fuelled = np.nonzero(desired > 0)[0]
+    last = fuelled[-300:] if fuelled.size else np.arange(max(n - 300, 0), n)
+    if not math.isfinite(s["fuel_mg_after"]) and np.isfinite(est[last]).any():
+        after = float(np.nanmean(est[last]))
+        s["fuel_mg_after"] = after
+        d = s["desired_fuel_mg"]
+        s["fuel_error_pct_after"] = 100.0 * (after / d - 1.0) if d > 0 else math.nan
+    return s
+
+
+def read_log(path: str | Path) -> Iterable[can.Message]:
+    """Frames of a log file, format by suffix (``can.LogReader``).
+
+    :raises ConfigError: unknown suffix or missing file.
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise ConfigError(f"{p}: log file not found")
+    try:
+        return can.LogReader(str(p))
+    except ValueError as exc:  # unknown suffix
+        raise ConfigError(f"{p}: {exc}") from None
+
+
+def replay_log(path: str | Path, cfg: DaemonConfig, base_dir: Path | None = None,
+               progress: Callable[[int], None] | None = None) -> Replayer:
+    """Replay a whole log; returns the replayer (rows and :meth:`Replayer.summary`)."""
+    rp = Replayer(cfg, base_dir)
+    reader = read_log(path)
+    try:
+        for msg in reader:
+            rp.feed(msg)
+            if progress is not None and rp.frames % 5000 == 0:
+                progress(rp.frames)
+    except (ValueError, OSError, EOFError) as exc:
+        if rp.frames == 0:
+            raise ConfigError(f"{path}: cannot read log: {exc}") from None
+        rp.truncated = f"{type(exc).__name__}: {exc}"
+    finally:
+        stop = getattr(reader, "stop", None)
+        if stop is not None:
+            stop()
+    return rp
+
+
+def _fmt(x: float, spec: str) -> str:
+    return "nan" if not math.isfinite(x) else format(x, spec)
+
+
+def write_csv(rows: list[ReplayRow], path: str | Path) -> None:
+    """One row per replayed cycle, columns :data:`CSV_COLUMNS`."""
+    with open(path, "w", newline="") as f:
+        f.write(",".join(CSV_COLUMNS) + "\n")
+        for r in rows:
+            f.write(",".join((
+                str(r.cycle), _fmt(r.time, ".6f"), _fmt(r.rpm, ".3f"), _fmt(r.desired_mg, ".6f"),
+                _fmt(r.estimated_mg, ".6f"), _fmt(r.theta, ".7f"), _fmt(r.fe_predicted, ".7f"),
+                _fmt(r.fe_measured, ".7f"), _fmt(r.error, ".4e"), str(int(r.learning)), str(r.freeze),
+                "|".join(Freeze.describe(r.freeze)), str(r.cell))) + "\n")
+
+
+def trace_arrays(rows: list[ReplayRow]) -> dict[str, np.ndarray]:
+    """Column arrays of the replay (for plots)."""
+    cols = ("cycle", "desired_mg", "estimated_mg", "theta", "fe_predicted", "fe_measured", "learning")
+    return {c: np.array([getattr(r, c) for r in rows], dtype=float) for c in cols}
+
+
+def load_run_csv(path: str | Path) -> tuple[dict[str, np.ndarray], str]:
+    """Columns of a ``railcal simulate --csv`` or ``railcal replay --csv`` file, for plotting.
+
+    Returns (arrays, fuel label): ``"actual"`` for a simulate CSV (``actual_mg``), ``"estimated"``
+    for a replay CSV (``estimated_mg``); the fuel column is returned as ``fuel_mg`` either way.
+
+    :raises ConfigError: missing file or columns, or no rows.
+    """
+    import csv
+
+    p = Path(path)
+    if not p.is_file():
+        raise ConfigError(f"{p}: file not found")
+    with open(p, newline="") as f:
+        reader = csv.DictReader(f)
+        header = reader.fieldnames or []
+        fuel = "actual_mg" if "actual_mg" in header else "estimated_mg" if "estimated_mg" in header else None
+        need = ["cycle", "desired_mg", "theta", "fe_predicted", "fe_measured", "learning"]
+        missing = [c for c in need if c not in header] + ([] if fuel else ["actual_mg or estimated_mg"])
+        if missing:
+            raise ConfigError(f"{p}: not a simulate/replay CSV: missing column(s) {', '.join(missing)}")
+        cols: dict[str, list[float]] = {c: [] for c in need + ["fuel_mg"]}
+
+        def num(x: str | None) -> float:
+            try:
+                return float(x) if x not in (None, "") else math.nan
+            except ValueError:
+                return math.nan
+
+        for row in reader:
+            for c in need:
+                cols[c].append(num(row[c]))
+            cols["fuel_mg"].append(num(row[fuel]))  # type: ignore[index]
+    if not cols["cycle"]:
+        raise ConfigError(f"{p}: no rows")
+    return {c: np.array(v, dtype=float) for c, v in cols.items()}, "actual" if fuel == "actual_mg" else "estimated"
+
+
+def plot_run_csv(path: str | Path, out: str | Path, title: str | None = None) -> dict:
+    """The paper's three panels from a run CSV; the activation (first learning cycle) is marked."""
+    from railcal.sim.plot import plot_arrays
+
+    a, label = load_run_csv(path)
+    learning = np.nonzero(a["learning"] > 0.5)[0]
+    activation = int(a["cycle"][learning[0]]) if learning.size else None
+    if title is None:
+        title = f"{Path(path).name}" + (" (fuel estimated from the O2 error)" if label == "estimated" else "")
+    plot_arrays(a["cycle"], a["desired_mg"], a["fuel_mg"], a["theta"], a["fe_predicted"], a["fe_measured"], out,
+                title, activation, actual_label=label)
+    return {"csv": str(path), "png": str(out), "rows": int(len(a["cycle"])), "fuel": label, "activation": activation}
+
+
+__all__ = ["load_run_csv", "plot_run_csv", "CSV_COLUMNS", "ReplayRow", "Replayer", "estimate_fuel_kg", "read_log", "replay_log", "write_csv",
+           "trace_arrays"]

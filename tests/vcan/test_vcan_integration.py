@@ -1,0 +1,221 @@
+"""Integration on a real SocketCAN bus (vcan0 in the VM): `railcal ecu-sim` and `railcal run` as
+separate OS processes, exactly as on a bench PC with can0.
+
+Speed factor 4 and lockstep in the ECU simulator keep the closed loop deterministic on a slow,
+emulated machine; gains (-4.5, 0) shorten the run (criterion holds, SPEC 9 "balanced" gains).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import time
+from importlib import resources
+from pathlib import Path
+
+import cantools
+import pytest
+
+from railcal.codec.e2e import E2EChecker, E2EStatus, layout_from_message
+from railcal.daemon.state import StateStore
+
+pytestmark = pytest.mark.vcan
+
+SPEED = 4.0
+DB = cantools.database.load_file(str(resources.files("railcal.dbc") / "railcal.dbc"), strict=True)
+THETA = DB.get_message_by_name("RC_Theta")
+
+
+def write_config(tmp: Path, channel: str = "vcan0", extra: str = "") -> Path:
+    text = (resources.files("railcal.dbc") / "railcal-bench.toml").read_text()
+    text = text.replace('channel = "can0"', f'channel = "{channel}"')
+    text = text.replace("gains = [-1.2, -1.2]", "gains = [-4.5, 0.0]")
+    text = text.replace('directory = "/var/lib/railcal"', f'directory = "{tmp / "state"}"')
+    text += "\n[record]\ncycles_csv = \"%s\"\n" % (tmp / "cycles.csv")
+    text = text.replace("[log]", "[log]") + extra
+    p = tmp / "railcal.toml"
+    p.write_text(text)
+    return p
+
+
+class Proc:
+    def __init__(self, args: list[str], log: Path):
+        self.log = log
+        self._f = open(log, "wb")  # noqa: SIM115
+        self.p = subprocess.Popen(args, stdout=self._f, stderr=subprocess.STDOUT)
+
+    def text(self) -> str:
+        if not self._f.closed:
+            self._f.flush()
+        return self.log.read_text(errors="replace")
+
+    def stop(self, sig=signal.SIGTERM, timeout=30.0) -> int:
+        if self.p.poll() is None:
+            self.p.send_signal(sig)
+            try:
+                self.p.wait(timeout)
+            except subprocess.TimeoutExpired:
+                self.p.kill()
+                self.p.wait()
+        self._f.close()
+        return self.p.returncode
+
+
+def ecu_sim(tmp: Path, cycles: int, name: str = "ecu", lockstep: bool = True) -> Proc:
+    args = ["railcal", "ecu-sim", "-s", "paper-case1", "--interface", "socketcan", "--channel", "vcan0",
+            "--speed", str(SPEED), "--cycles", str(cycles), "--json", str(tmp / f"{name}.json"),
+            "--csv", str(tmp / f"{name}.csv")]
+    if lockstep:
+        args += ["--lockstep-ms", "300"]
+    return Proc(args, tmp / f"{name}.log")
+
+
+def daemon(cfg: Path, tmp: Path, name: str = "daemon") -> Proc:
+    """Start `railcal run` and wait until its bus is open (Python starts slowly under emulation)."""
+    d = Proc(["railcal", "run", "--config", str(cfg)], tmp / f"{name}.log")
+    assert wait_for(lambda: "bus open" in d.text() or d.p.poll() is not None, 120), d.text()
+    assert d.p.poll() is None, d.text()
+    return d
+
+
+def tail(p: Proc, n: int = 25) -> str:
+    return "\n".join(p.text().splitlines()[-n:])
+
+
+def wait_for(pred, timeout: float, step: float = 0.1) -> bool:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if pred():
+            return True
+        time.sleep(step)
+    return False
+
+
+def read_csv(path: Path) -> list[dict]:
+    with open(path) as f:
+        return list(csv.DictReader(f))
+
+
+def theta_frames(lines: list[str]) -> list[tuple[float, dict, bytes]]:
+    out = []
+    for line in lines:
+        stamp, _iface, frame = line.split()
+        cid, _, payload = frame.partition("#")
+        if int(cid, 16) == THETA.frame_id:
+            data = bytes.fromhex(payload)
+            out.append((float(stamp.strip("()")), THETA.decode(data, decode_choices=False), data))
+    return out
+
+
+def test_closed_loop_converges_and_candump_sees_valid_theta(tmp_path, candump):
+    cfg = write_config(tmp_path)
+    cap = candump("vcan0")
+    d = daemon(cfg, tmp_path)
+    e = ecu_sim(tmp_path, 600)
+    assert e.p.wait(300) == 0, e.text()
+    lines = cap.stop()
+    assert d.stop() == 0, d.text()
+    summary = json.loads((tmp_path / "ecu.json").read_text())
+    assert summary["fuel_mg_before"] == pytest.approx(22.30, abs=0.05)
+    assert abs(summary["fuel_mg_after"] / 20.0 - 1) < 0.005, (summary, tail(d))
+    assert summary["fallbacks"] == 0 and summary["theta_rejected"] == 0
+    # every theta frame candump saw decodes with the DBC, passes E2E and is in bounds
+    frames = theta_frames(lines)
+    assert len(frames) >= 600
+    chk = E2EChecker(layout_from_message(THETA), max_delta_counter=1)
+    statuses = [chk.check(data) for _, _, data in frames]
+    assert all(s is E2EStatus.OK for s in statuses), set(statuses)
+    assert all(0.8 <= v["Theta"] <= 1.25 and v["ThetaValid"] == 1 for _, v, _ in frames)
+    assert frames[-1][1]["Theta"] > 1.05
+    # the daemon sent nothing but its two IDs
+    ecu_ids = {m.frame_id for m in DB.messages if m.senders and m.senders[0] != "RAILCAL"}
+    sent_by_others = {int(l.split()[2].split("#")[0], 16) for l in lines} - ecu_ids
+    assert sent_by_others <= {0x3A0, 0x3A1}
+    log = d.text()
+    assert "bus open" in log and "interface=socketcan" in log and "stopped" in log
+
+
+def test_daemon_killed_ecu_falls_back_then_restart_resumes(tmp_path):
+    cfg = write_config(tmp_path)
+    d = daemon(cfg, tmp_path)
+    e = ecu_sim(tmp_path, 100000, lockstep=False)
+    store = StateStore(tmp_path / "state")
+    # learn until a few iterations are persisted
+    assert wait_for(lambda: (st := store.load().state) is not None and st.iterations.get(0, 0) >= 8, 180), d.text()
+    t_kill = time.time()
+    d.stop(signal.SIGKILL)
+    persisted = store.load().state
+    expected_theta = 1.0 + persisted.cells[0][-1]
+    time.sleep(3.0)  # the ECU runs on without railcal
+    d2 = daemon(cfg, tmp_path, "daemon2")
+    assert wait_for(lambda: "state restored" in d2.text(), 60), d2.text()
+    time.sleep(3.0)
+    e.stop(signal.SIGINT)
+    assert d2.stop() == 0
+    rows = read_csv(tmp_path / "ecu.csv")
+    src = [int(r["theta_source"]) for r in rows]
+    theta = [float(r["theta"]) for r in rows]
+    wall = [float(r["wall_time"]) for r in rows]
+    # railcal in charge, then the timeout fallback (source 2, theta 1.0), then railcal again
+    assert 2 in src, (sorted(set(src)), tail(e), tail(d2))
+    first_fb = src.index(2)
+    assert all(s == 1 for s in src[first_fb - 20:first_fb])
+    assert theta[first_fb] == 1.0
+    back = next(i for i in range(first_fb, len(src)) if src[i] == 1)
+    assert back - first_fb > 10  # it stayed on theta = 1 while the daemon was away
+    # the restarted daemon's first theta is the persisted one (to the signal's 1e-4 resolution)
+    assert theta[back] == pytest.approx(expected_theta, abs=1.5e-4)
+    # the fallback came within the timeout (500 ms engine time = 125 ms at 4x) after the kill,
+    # plus one cycle and the emulated machine's scheduling slack
+    assert wall[first_fb] - t_kill < 0.125 + 0.025 + 1.0, wall[first_fb] - t_kill
+    assert "theta frames timed out" in e.text()
+
+
+def test_interface_down_up_daemon_recovers_without_restart(tmp_path):
+    cfg = write_config(tmp_path)
+    d = daemon(cfg, tmp_path)
+    e = ecu_sim(tmp_path, 100000, lockstep=False)
+    assert wait_for(lambda: "learning=True" in d.text() or _learning_rows(tmp_path) > 20, 120), d.text()
+    n_before = len(read_csv(tmp_path / "cycles.csv"))
+    subprocess.run(["ip", "link", "set", "vcan0", "down"], check=True)
+    try:
+        time.sleep(2.0)
+    finally:
+        subprocess.run(["ip", "link", "set", "vcan0", "up"], check=True)
+    # the ECU simulator may have died on the down interface; restart it if so
+    if e.p.poll() is not None:
+        e = ecu_sim(tmp_path, 100000, name="ecu2", lockstep=False)
+    assert wait_for(lambda: "bus reopened" in d.text(), 30), d.text()
+    assert wait_for(lambda: _learning_rows(tmp_path, after=n_before + 5) > 5, 120), d.text()
+    e.stop(signal.SIGINT)
+    assert d.p.poll() is None  # never restarted
+    assert d.stop() == 0
+    log = d.text()
+    assert "bus lost" in log and "bus reopened" in log
+    rows = read_csv(tmp_path / "cycles.csv")
+    # cycles assembled right after the outage are frozen (stale inputs), learning resumes later
+    after = rows[n_before:]
+    assert any(r["learning"] == "0" and "stale" in r["freeze"] for r in after)
+    assert any(r["learning"] == "1" for r in after)
+
+
+def _learning_rows(tmp: Path, after: int = 0) -> int:
+    p = tmp / "cycles.csv"
+    if not p.exists():
+        return 0
+    return sum(1 for r in read_csv(p)[after:] if r["learning"] == "1")
+
+
+def test_check_config_and_bad_config_on_the_bench(tmp_path):
+    cfg = write_config(tmp_path)
+    r = subprocess.run(["railcal", "check-config", str(cfg), "--json"], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    info = json.loads(r.stdout)
+    assert info["valid"] and set(info["sends"]) == {"0x3A0", "0x3A1"}
+    bad = tmp_path / "bad.toml"
+    bad.write_text(cfg.read_text().replace("\n[bus]\n", "\n[bus]\nchanel = 'x'\n"))
+    r = subprocess.run(["railcal", "check-config", str(bad)], capture_output=True, text=True)
+    assert r.returncode == 2 and "bus.chanel: unknown key" in r.stderr and "Traceback" not in r.stderr
