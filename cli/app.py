@@ -33,3 +33,7 @@ app.command("plot")(plot.command)
 
 def main() -> None:  # console-script entry point
     app()
+
+
+if __name__ == "__main__":
+    main()

@@ -26,6 +26,7 @@ def command(
     cycles: Annotated[Optional[int], typer.Option(min=1, help="stop after this many cycles")] = None,
     theta_timeout_ms: Annotated[float, typer.Option(help="fall back to theta = 1 after this (engine time)")] = 500.0,
     lockstep_ms: Annotated[float, typer.Option(help="wait up to this (wall ms) for the theta answering each cycle; 0 = real time")] = 0.0,
+    mute: Annotated[Optional[list[str]], typer.Option(help="fault injection: MESSAGE@FIRST-LAST (engine cycles) not sent")] = None,
     json_out: Annotated[Optional[Path], typer.Option("--json", help="write a summary at the end ('-' = stdout)")] = None,
     csv_out: Annotated[Optional[Path], typer.Option("--csv", help="write the per-cycle ground truth")] = None,
 ) -> None:
@@ -36,7 +37,20 @@ def command(
         bus = can.Bus(interface=interface, channel=channel)
     except (can.CanError, OSError, ValueError) as exc:
         fail(f"cannot open {interface}:{channel}: {exc}")
-    sim = EcuSimulator(scn, bus, speed=speed, theta_timeout_s=theta_timeout_ms / 1000.0, lockstep_s=lockstep_ms / 1000.0)
+    mutes = {}
+    for item in mute or []:
+        try:
+            name, rng = item.split("@")
+            first, last = (int(x) for x in rng.split("-"))
+        except ValueError:
+            fail(f"--mute: expected MESSAGE@FIRST-LAST, got {item!r}")
+        mutes[name] = (first, last)
+    try:
+        sim = EcuSimulator(scn, bus, speed=speed, theta_timeout_s=theta_timeout_ms / 1000.0,
+                           lockstep_s=lockstep_ms / 1000.0, mute=mutes)
+    except ValueError as exc:
+        bus.shutdown()
+        fail(str(exc))
     signal.signal(signal.SIGTERM, lambda *_: sim.stop())
     signal.signal(signal.SIGINT, lambda *_: sim.stop())
     try:

@@ -296,7 +296,13 @@ class Daemon:
         self.recorder.close()
         log.info("stopped", extra={"cycles": self.stats.cycles, "theta": round(self.learner.theta, 5),
                                    "frames_rx": self.edge.stats.rx, "frames_tx": self.edge.stats.tx,
-                                   "rejected": self.codec.rejections.total})
+                                   "rejected": self.codec.rejections.total, "kernel_drops": self.edge.stats.kernel_drops,
+                                   "e2e_lost": self.e2e_lost_frames(), "missed_cycles": self.assembler.missed_cycles,
+                                   "learning_cycles": self.stats.learning_cycles})
+
+    def e2e_lost_frames(self) -> int:
+        """Relevant frames lost on the way, from the gaps in the senders' E2E counters."""
+        return sum(d.e2e.lost_frames for d in self.codec._all() if d.e2e is not None)
 
     def counters(self) -> dict:
         """Frame and rejection counters (for summaries, status and tests)."""
@@ -304,7 +310,7 @@ class Daemon:
         return {
             "frames_rx": e.rx, "frames_tx": e.tx, "frames_rejected": c.rejections.total,
             "rejected_by_reason": dict(c.rejections.by_reason), "rejected_by_input": dict(c.rejections.by_input),
-            "frames_unknown": c.unknown_frames, "kernel_drops": e.kernel_drops, "tx_failed": e.tx_failed,
+            "frames_unknown": c.unknown_frames, "kernel_drops": e.kernel_drops, "e2e_lost": self.e2e_lost_frames(), "tx_failed": e.tx_failed,
             "tx_retries": e.tx_retries, "bus_lost": e.lost, "bus_reopens": e.reopens,
             "error_frames": e.error_frames, "model_rejections": self.learner.model_rejections,
             "cycles": self.stats.cycles, "learning_cycles": self.stats.learning_cycles,

@@ -67,19 +67,26 @@ class EcuSimulator:
     :param lockstep_s: if > 0, wait up to this long (wall time) before each injection for the theta
         frame that answers the cycle (RC_Theta.CycleRef): deterministic closed loops on slow or
         loaded machines, at the price of real-time fidelity.
+    :param mute: fault injection: message name -> (first, last) engine cycle during which that
+        message is not sent (e.g. the lambda module going silent).
     :param min_timeout_wall_s: lower bound of the timeout in wall-clock seconds (the demo uses 0.25 s
         so that scheduling hiccups of a loaded PC at high ``speed`` do not trigger the fallback).
     """
 
     def __init__(self, scn: Scenario, bus: can.BusABC, speed: float = 1.0, theta_timeout_s: float = 0.5,
                  injection_fraction: float = 0.5, dbc_path: Path | None = None, learn_enable: bool = True,
-                 min_timeout_wall_s: float = 0.0, lockstep_s: float = 0.0) -> None:
+                 min_timeout_wall_s: float = 0.0, lockstep_s: float = 0.0,
+                 mute: dict[str, tuple[int, int]] | None = None) -> None:
         self.scn = scn
         self.bus = bus
         self.speed = speed
         # engine-time timeout; a floor in wall time keeps a loaded machine from faking a lost daemon
         self.timeout = max(theta_timeout_s, min_timeout_wall_s * speed)
         self.lockstep = lockstep_s
+        self.mute = dict(mute or {})
+        for name in self.mute:
+            if name not in self.msgs:
+                raise ValueError(f"mute: unknown message {name!r} (known: {', '.join(SENDS)})")
         self.theta_ref: int | None = None
         self.lockstep_waits = 0
         self.lockstep_misses = 0
@@ -151,6 +158,9 @@ class EcuSimulator:
         raise KeyError(name)
 
     def send(self, name: str) -> None:
+        window = self.mute.get(name)
+        if window is not None and window[0] <= self.cycle <= window[1]:
+            return
         m = self.msgs[name]
         values = {s.name: 0 for s in m.signals}
         values.update(self._values(name))

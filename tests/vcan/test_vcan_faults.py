@@ -1,0 +1,96 @@
+"""Fault tests on a real SocketCAN bus (issue 5), daemon and ECU simulator as processes on vcan0:
+the lambda message stopping and resuming, and a flood of unrelated traffic at full rate (cangen).
+CLI diagnostics (status, monitor) are exercised against the same live bus."""
+
+from __future__ import annotations
+
+import json
+import re
+import shutil
+import signal
+import subprocess
+
+import pytest
+
+from test_vcan_integration import SPEED, Proc, daemon, ecu_sim, read_csv, tail, wait_for, write_config
+
+pytestmark = pytest.mark.vcan
+
+
+def stopped_fields(text: str) -> dict[str, str]:
+    line = [l for l in text.splitlines() if "event=stopped" in l][-1]
+    return dict(re.findall(r"(\w+)=(\S+)", line))
+
+
+def test_lambda_message_stops_then_resumes(tmp_path):
+    cfg = write_config(tmp_path)
+    d = daemon(cfg, tmp_path)
+    e = Proc(["railcal", "ecu-sim", "-s", "paper-case1", "--interface", "socketcan", "--channel", "vcan0",
+              "--speed", str(SPEED), "--cycles", "460", "--lockstep-ms", "300", "--mute", "LAMBDA_Status@250-299",
+              "--json", str(tmp_path / "ecu.json"), "--csv", str(tmp_path / "ecu.csv")], tmp_path / "ecu-muted.log")
+    assert e.p.wait(400) == 0, tail(e)
+    assert d.stop() == 0, tail(d)
+    rows = read_csv(tmp_path / "cycles.csv")
+    by_counter = {int(r["counter"]): r for r in rows if r["counter"]}
+    # learning ran before the outage
+    assert any(by_counter[c]["learning"] == "1" for c in range(200, 250) if c in by_counter)
+    # within one cycle of the lambda frames stopping (their 50 ms timeout = 2 cycles at 4x): frozen
+    frozen = [c for c in range(252, 300) if c in by_counter]
+    assert frozen and all(by_counter[c]["learning"] == "0" and "stale" in by_counter[c]["freeze"] for c in frozen)
+    held = [float(by_counter[c]["theta"]) for c in frozen]
+    before = [float(by_counter[c]["theta"]) for c in range(240, 250) if c in by_counter]
+    # theta held: the learned 10-cycle pattern goes on unchanged (theta(k) = theta(k-10))
+    assert max(abs(a - b) for a, b in zip(held[10:], held[:-10])) < 1e-9 if len(held) > 10 else True
+    assert min(before) - 1e-3 <= sum(held) / len(held) <= max(before) + 1e-3
+    # learning resumes after the lambda frames return (resume_cycles = 10 good cycles)
+    resumed = [c for c in range(300, 460) if c in by_counter and by_counter[c]["learning"] == "1"]
+    assert resumed and resumed[0] - 300 <= 15, resumed[:3]
+    (tmp_path / "figures.json").write_text(json.dumps({"recover_cycles": resumed[0] - 300}))
+
+
+@pytest.mark.skipif(shutil.which("cangen") is None, reason="cangen (can-utils) not installed")
+def test_unrelated_flood_at_full_rate_loses_no_relevant_frame(tmp_path):
+    cfg = write_config(tmp_path)
+    d = daemon(cfg, tmp_path)
+    flood = subprocess.Popen(["cangen", "vcan0", "-g", "0", "-e", "-I", "r", "-L", "8", "-D", "r", "-i"],
+                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        e = ecu_sim(tmp_path, 500)
+        assert e.p.wait(400) == 0, tail(e)
+    finally:
+        flood.send_signal(signal.SIGINT)
+        flood.wait(10)
+    assert d.stop() == 0
+    f = stopped_fields(d.text())
+    assert int(f["kernel_drops"]) == 0, f
+    assert int(f["e2e_lost"]) == 0, f
+    assert int(f["missed_cycles"]) == 0, f
+    summary = json.loads((tmp_path / "ecu.json").read_text())
+    assert summary["fallbacks"] == 0
+    assert abs(summary["fuel_mg_after"] / 20.0 - 1) < 0.01, summary
+
+
+def test_status_and_monitor_against_the_live_bus(tmp_path):
+    cfg = write_config(tmp_path)
+    d = daemon(cfg, tmp_path)
+    e = ecu_sim(tmp_path, 100000, lockstep=False)
+    try:
+        assert wait_for(lambda: (tmp_path / "state").exists() and any((tmp_path / "state").glob("state-*.json")),
+                        240), tail(d)
+        r = subprocess.run(["railcal", "status", "--config", str(cfg), "--json", "--timeout", "5"],
+                           capture_output=True, text=True, timeout=120)
+        assert r.returncode == 0, r.stderr
+        st = json.loads(r.stdout)
+        assert st["daemon_running"] and st["bus"]["status_seen"] and st["bus"]["theta_seen"]
+        assert 0.8 <= st["bus"]["theta"] <= 1.25
+        assert "0" in st["state"]["cells"] and st["state"]["problems"] == []
+        r = subprocess.run(["railcal", "monitor", "--config", str(cfg), "--json", "--duration", "4"],
+                           capture_output=True, text=True, timeout=120)
+        assert r.returncode == 0, r.stderr
+        mon = json.loads(r.stdout)
+        assert mon["theta"] is not None and mon["status"] is not None
+        assert all(not v["stale"] for v in mon["inputs"].values()), mon["inputs"]
+        assert mon["o2"]["measured"] is not None and mon["o2"]["predicted"] is not None
+    finally:
+        e.stop(signal.SIGINT)
+        d.stop()
