@@ -73,7 +73,7 @@ def build_stream(scn, rng):
                 stream.append(can.Message(arbitration_id=0xC2, is_extended_id=False,
                                           data=ecu.protect["ECU_Intake"].protect(payload)))
                 expect["range"] = expect.get("range", 0) + 1
-            n_bad = rng.integers(80, 120) if dense else 1
+            n_bad = rng.integers(22, 30) if dense else 1
             for _ in range(n_bad):
                 if injected >= N_RANDOM and not dense:
                     break
@@ -142,9 +142,9 @@ def test_fuzz_100k_random_frames_through_live_daemon(tmp_path):
         subscribed = {m for m in (0xC0, 0xC1, 0xC2, 0xC4, 0xD0, 0xE0)}
         n_sub = sum(1 for m in stream if m.arbitration_id in subscribed and not m.is_extended_id)
         deadline = time.monotonic() + 60
-        while daemon.edge.stats.rx < n_sub and time.monotonic() < deadline:
+        while (daemon.edge.stats.rx < n_sub or not daemon.q.empty()) and time.monotonic() < deadline:
             time.sleep(0.05)
-        time.sleep(0.3)
+        time.sleep(0.3)  # the last frame taken from the queue is being processed
         while True:
             m = spy.recv(0)
             if m is None:

@@ -1,6 +1,6 @@
 """Fault tests on a real SocketCAN bus (issue 5), daemon and ECU simulator as processes on vcan0:
 the lambda message stopping and resuming, and a flood of unrelated traffic at full rate (cangen).
-CLI diagnostics (status, monitor) are exercised against the same live bus."""
+(CLI diagnostics against the live bus: tests/vcan/test_vcan_integration.py.)"""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ import subprocess
 
 import pytest
 
-from test_vcan_integration import SPEED, Proc, daemon, ecu_sim, read_csv, tail, wait_for, write_config
+from test_vcan_integration import SPEED, Proc, daemon, ecu_sim, read_csv, tail, write_config
 
 pytestmark = pytest.mark.vcan
 
@@ -24,12 +24,13 @@ def stopped_fields(text: str) -> dict[str, str]:
 
 def test_lambda_message_stops_then_resumes(tmp_path):
     cfg = write_config(tmp_path)
-    d = daemon(cfg, tmp_path)
+    d = daemon(cfg, tmp_path, wait=False)
     e = Proc(["railcal", "ecu-sim", "-s", "paper-case1", "--interface", "socketcan", "--channel", "vcan0",
               "--speed", str(SPEED), "--cycles", "460", "--lockstep-ms", "300", "--mute", "LAMBDA_Status@250-299",
               "--json", str(tmp_path / "ecu.json"), "--csv", str(tmp_path / "ecu.csv")], tmp_path / "ecu-muted.log")
     assert e.p.wait(400) == 0, tail(e)
     assert d.stop() == 0, tail(d)
+    assert "bus open" in d.text()
     rows = read_csv(tmp_path / "cycles.csv")
     by_counter = {int(r["counter"]): r for r in rows if r["counter"]}
     # learning ran before the outage
@@ -68,29 +69,3 @@ def test_unrelated_flood_at_full_rate_loses_no_relevant_frame(tmp_path):
     summary = json.loads((tmp_path / "ecu.json").read_text())
     assert summary["fallbacks"] == 0
     assert abs(summary["fuel_mg_after"] / 20.0 - 1) < 0.01, summary
-
-
-def test_status_and_monitor_against_the_live_bus(tmp_path):
-    cfg = write_config(tmp_path)
-    d = daemon(cfg, tmp_path)
-    e = ecu_sim(tmp_path, 100000, lockstep=False)
-    try:
-        assert wait_for(lambda: (tmp_path / "state").exists() and any((tmp_path / "state").glob("state-*.json")),
-                        240), tail(d)
-        r = subprocess.run(["railcal", "status", "--config", str(cfg), "--json", "--timeout", "5"],
-                           capture_output=True, text=True, timeout=120)
-        assert r.returncode == 0, r.stderr
-        st = json.loads(r.stdout)
-        assert st["daemon_running"] and st["bus"]["status_seen"] and st["bus"]["theta_seen"]
-        assert 0.8 <= st["bus"]["theta"] <= 1.25
-        assert "0" in st["state"]["cells"] and st["state"]["problems"] == []
-        r = subprocess.run(["railcal", "monitor", "--config", str(cfg), "--json", "--duration", "4"],
-                           capture_output=True, text=True, timeout=120)
-        assert r.returncode == 0, r.stderr
-        mon = json.loads(r.stdout)
-        assert mon["theta"] is not None and mon["status"] is not None
-        assert all(not v["stale"] for v in mon["inputs"].values()), mon["inputs"]
-        assert mon["o2"]["measured"] is not None and mon["o2"]["predicted"] is not None
-    finally:
-        e.stop(signal.SIGINT)
-        d.stop()

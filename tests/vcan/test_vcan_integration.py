@@ -73,12 +73,17 @@ def ecu_sim(tmp: Path, cycles: int, name: str = "ecu", lockstep: bool = True) ->
     return Proc(args, tmp / f"{name}.log")
 
 
-def daemon(cfg: Path, tmp: Path, name: str = "daemon") -> Proc:
-    """Start `railcal run` and wait until its bus is open (Python starts slowly under emulation)."""
+def daemon(cfg: Path, tmp: Path, name: str = "daemon", wait: bool = True) -> Proc:
+    """Start `railcal run`; with ``wait``, until its bus is open (Python starts slowly under emulation)."""
     d = Proc(["railcal", "run", "--config", str(cfg)], tmp / f"{name}.log")
+    if wait:
+        wait_open(d)
+    return d
+
+
+def wait_open(d: Proc) -> None:
     assert wait_for(lambda: "bus open" in d.text() or d.p.poll() is not None, 120), d.text()
     assert d.p.poll() is None, d.text()
-    return d
 
 
 def tail(p: Proc, n: int = 25) -> str:
@@ -110,14 +115,26 @@ def theta_frames(lines: list[str]) -> list[tuple[float, dict, bytes]]:
     return out
 
 
-def test_closed_loop_converges_and_candump_sees_valid_theta(tmp_path, candump):
+def test_closed_loop_converges_candump_status_monitor(tmp_path, candump):
+    """The closed loop over vcan0 converges like the demo; candump sees valid theta frames; the
+    CLI diagnostics (status, monitor) work against the live bus while it runs."""
     cfg = write_config(tmp_path)
     cap = candump("vcan0")
-    d = daemon(cfg, tmp_path)
+    d = daemon(cfg, tmp_path, wait=False)  # both start at once: the daemon counts its own valid cycles
     e = ecu_sim(tmp_path, 600)
+    wait_open(d)
+    # diagnostics while the loop runs (after the first state save, so status shows a cell)
+    assert wait_for(lambda: any((tmp_path / "state").glob("state-*.json")) or e.p.poll() is not None, 240), tail(d)
+    mon = subprocess.Popen(["railcal", "monitor", "--config", str(cfg), "--json", "--duration", "3"],
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    st = subprocess.run(["railcal", "status", "--config", str(cfg), "--json", "--timeout", "5"],
+                        capture_output=True, text=True, timeout=180)
+    mon_out, mon_err = mon.communicate(timeout=180)
+    assert mon.returncode == 0, mon_err
     assert e.p.wait(300) == 0, e.text()
     lines = cap.stop()
     assert d.stop() == 0, d.text()
+
     summary = json.loads((tmp_path / "ecu.json").read_text())
     assert summary["fuel_mg_before"] == pytest.approx(22.30, abs=0.05)
     assert abs(summary["fuel_mg_after"] / 20.0 - 1) < 0.005, (summary, tail(d))
@@ -136,12 +153,24 @@ def test_closed_loop_converges_and_candump_sees_valid_theta(tmp_path, candump):
     assert sent_by_others <= {0x3A0, 0x3A1}
     log = d.text()
     assert "bus open" in log and "interface=socketcan" in log and "stopped" in log
+    # railcal status: the daemon's frames on the bus and its state directory
+    assert st.returncode == 0, st.stderr
+    rep = json.loads(st.stdout)
+    assert rep["daemon_running"] and rep["bus"]["status_seen"] and rep["bus"]["theta_seen"]
+    assert 0.8 <= rep["bus"]["theta"] <= 1.25
+    assert "0" in rep["state"]["cells"] and rep["state"]["problems"] == []
+    # railcal monitor: every mapped input fresh, O2 measured and predicted, theta seen
+    snap = json.loads(mon_out)
+    assert snap["theta"] is not None and snap["status"] is not None
+    assert all(not v["stale"] for v in snap["inputs"].values()), snap["inputs"]
+    assert snap["o2"]["measured"] is not None and snap["o2"]["predicted"] is not None
 
 
 def test_daemon_killed_ecu_falls_back_then_restart_resumes(tmp_path):
     cfg = write_config(tmp_path)
-    d = daemon(cfg, tmp_path)
+    d = daemon(cfg, tmp_path, wait=False)
     e = ecu_sim(tmp_path, 100000, lockstep=False)
+    wait_open(d)
     store = StateStore(tmp_path / "state")
     # learn until a few iterations are persisted
     assert wait_for(lambda: (st := store.load().state) is not None and st.iterations.get(0, 0) >= 8, 180), d.text()
@@ -166,8 +195,12 @@ def test_daemon_killed_ecu_falls_back_then_restart_resumes(tmp_path):
     assert theta[first_fb] == 1.0
     back = next(i for i in range(first_fb, len(src)) if src[i] == 1)
     assert back - first_fb > 10  # it stayed on theta = 1 while the daemon was away
-    # the restarted daemon's first theta is the persisted one (to the signal's 1e-4 resolution)
-    assert theta[back] == pytest.approx(expected_theta, abs=1.5e-4)
+    # the restarted daemon holds the persisted pattern exactly (to the signal's 1e-4 resolution):
+    # during its warm-up it applies theta(k) = theta(k-N) from the restored ring
+    restored = [1.0 + v for v in persisted.cells[0]]
+    for th in theta[back:back + 10]:
+        assert min(abs(th - r) for r in restored) < 1.5e-4, (th, restored)
+    assert min(abs(th - expected_theta) for th in theta[back:back + 10]) < 1.5e-4
     # the fallback came within the timeout (500 ms engine time = 125 ms at 4x) after the kill,
     # plus one cycle and the emulated machine's scheduling slack
     assert wall[first_fb] - t_kill < 0.125 + 0.025 + 1.0, wall[first_fb] - t_kill
@@ -176,8 +209,9 @@ def test_daemon_killed_ecu_falls_back_then_restart_resumes(tmp_path):
 
 def test_interface_down_up_daemon_recovers_without_restart(tmp_path):
     cfg = write_config(tmp_path)
-    d = daemon(cfg, tmp_path)
+    d = daemon(cfg, tmp_path, wait=False)
     e = ecu_sim(tmp_path, 100000, lockstep=False)
+    wait_open(d)
     assert wait_for(lambda: "learning=True" in d.text() or _learning_rows(tmp_path) > 20, 120), d.text()
     n_before = len(read_csv(tmp_path / "cycles.csv"))
     subprocess.run(["ip", "link", "set", "vcan0", "down"], check=True)
