@@ -203,8 +203,9 @@ class DaemonConfig(Strict):
     def _cycle(self) -> "DaemonConfig":
         if self.cycle.source == "counter" and "cycle_counter" not in self.inputs:
             raise ValueError("cycle.source = 'counter' needs an inputs.cycle_counter mapping (or use 'speed')")
-        if self.learning.gains == "auto" and self.injector is None:
-            raise ValueError("learning.gains = 'auto' needs the [injector] model data (for gamma)")
+        if self.learning.overrun_adaptation and self.inputs["exhaust_o2"].quantity == "lambda":
+            raise ValueError("learning.overrun_adaptation needs an O2 concentration signal for inputs.exhaust_o2 "
+                             "(quantity 'o2_mole_fraction' or 'o2_mass_fraction'): lambda saturates in fuel cut-off")
         return self
 
     def dbc_paths(self, base: Path | None = None) -> list[Path]:

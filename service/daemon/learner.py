@@ -7,17 +7,24 @@ with the desired fuel and the measured signals to give F^_e(k+1).
 
 from __future__ import annotations
 
+import logging
 import math
-from dataclasses import dataclass
+import threading
+from dataclasses import dataclass, replace
 
 from railcal.config import DaemonConfig
 from railcal.daemon.assembler import CycleSample
 from railcal.daemon.guard import Freeze, SteadyDetector, WarmUp
 from railcal.errors import ModelInputError
+from railcal.numerics.adaptation import CorrectionDiagnostic, OverrunAdapter
 from railcal.numerics.cells import cell_index
+from railcal.numerics.criterion import SensorDynamics
 from railcal.numerics.eilc import Eilc
-from railcal.numerics.o2model import O2Model, lambda_to_o2
+from railcal.numerics.o2model import O2Model, coefficients, gas_masses, lambda_to_o2
 from railcal.numerics.plant import SensorModel
+from railcal.numerics.tuning import design_gains
+
+log = logging.getLogger("railcal.learner")
 
 MODEL_INPUTS = ("intake_pressure", "intake_temp", "exhaust_pressure", "exhaust_temp", "engine_speed",
                 "intake_o2", "fuel_desired")
@@ -48,12 +55,24 @@ class Learner:
     """
 
     def __init__(self, cfg: DaemonConfig, patterns: dict[int, list[float]] | None = None,
-                 gains: tuple[float, float] | None = None) -> None:
+                 gains: tuple[float, float] | None = None, offsets: dict[str, float] | None = None) -> None:
         self.cfg = cfg
+        lc = cfg.learning
         self.geom = cfg.engine.to_geometry()
         self.model = O2Model(self.geom, cfg.learning.closure)
         self.eta_v = cfg.model.volumetric_efficiency
-        self.settings = cfg.learning.eilc_settings(gains)
+        self.settings = lc.eilc_settings(gains, cfg.model.sensor_delay_cycles)
+        self.auto = gains is None and lc.gains == "auto"
+        self.designs: dict[int, tuple[float, float]] = {}
+        self._pending: dict[int, threading.Thread] = {}
+        self._designed: dict[int, tuple[float, float] | None] = {}
+        self.adapter = OverrunAdapter(max_offset=lc.overrun_max_offset) if lc.overrun_adaptation else None
+        if self.adapter is not None and offsets:
+            self.adapter.exhaust_offset = float(offsets.get("exhaust_o2", 0.0))
+            self.adapter.intake_offset = float(offsets.get("intake_o2", 0.0))
+        self.diag = (CorrectionDiagnostic(lc.diagnostic_limit, lc.diagnostic_debounce_cycles,
+                                          (lc.theta_min, lc.theta_max)) if lc.diagnostic else None)
+        self._intake_mapped = "intake_o2" in cfg.inputs and cfg.inputs["intake_o2"].value is None
         self.cells: dict[int, Eilc] = {}
         for cell, pat in (patterns or {}).items():
             e = Eilc(self.settings)
@@ -85,6 +104,55 @@ class Learner:
     def patterns(self) -> dict[int, list[float]]:
         return {c: e.pattern() for c, e in self.cells.items()}
 
+    def offsets(self) -> dict[str, float]:
+        """O2 sensor offsets learned in overrun (persisted with the patterns)."""
+        if self.adapter is None:
+            return {}
+        return {"exhaust_o2": self.adapter.exhaust_offset, "intake_o2": self.adapter.intake_offset}
+
+    # -- auto gains (issue 7): designed per cell off the cycle path ---------------------------------
+    def _request_design(self, cell: int, v: dict[str, float]) -> None:
+        if not self.auto or cell in self._pending or cell in self.designs:
+            return
+        needed = ("intake_pressure", "intake_temp", "exhaust_pressure", "exhaust_temp", "engine_speed", "fuel_desired")
+        if any(k not in v for k in needed) or v["fuel_desired"] <= 0:
+            return
+        lc, m = self.cfg.learning, self.cfg.model
+        theta = self.eilc(cell).mean_theta()
+
+        def work() -> None:
+            try:
+                c = coefficients(gas_masses(self.geom, v["intake_pressure"], v["intake_temp"], v["exhaust_pressure"],
+                                            v["exhaust_temp"], v["engine_speed"], self.eta_v),
+                                 v["fuel_desired"], lc.closure, self.geom.exhaust_events_per_step)
+                pole = math.exp(-(120.0 / v["engine_speed"]) / m.sensor_lag_s) if m.sensor_lag_s > 0 else 0.0
+                sensor = SensorDynamics(m.sensor_delay_cycles, pole) if (m.sensor_delay_cycles or pole) else None
+                d = design_gains(c, v["fuel_desired"] / theta, lc.cycles_per_iteration, self.settings.lead,
+                                 lc.o2_noise_sigma, lc.fuel_noise_budget_mg * 1e-6, sensor)
+                self._designed[cell] = (d.learning_gain, d.compensation_gain)
+                log.info("auto gains", extra={"cell": cell, "L": d.learning_gain, "K": d.compensation_gain,
+                                              "max_rho": round(d.max_rho, 4), "cycles_to_1pct": d.cycles_to_1pct,
+                                              "fuel_rms_mg": round(d.fuel_rms_mg, 3)})
+            except (ValueError, ModelInputError) as exc:
+                self._designed[cell] = None
+                log.error("auto gains: no admissible design, keeping the configured fallback",
+                          extra={"cell": cell, "error": str(exc)})
+
+        t = threading.Thread(target=work, name=f"railcal-tune-{cell}", daemon=True)
+        self._pending[cell] = t
+        t.start()
+
+    def _apply_designs(self) -> None:
+        for cell, g in list(self._designed.items()):
+            del self._designed[cell]
+            self._pending.pop(cell, None)
+            if g is None:
+                self.designs[cell] = (self.settings.learning_gain, self.settings.compensation_gain)
+                continue
+            self.designs[cell] = g
+            e = self.eilc(cell)
+            e.s = replace(e.s, learning_gain=g[0], compensation_gain=g[1])
+
     @property
     def theta(self) -> float:
         """theta currently in force (held value when frozen; 1.0 before anything was learned)."""
@@ -112,6 +180,19 @@ class Learner:
         speed = v.get("engine_speed")
         fuel = v.get("fuel_desired")
         fe_meas = v.get("exhaust_o2") if "exhaust_o2" not in s.stale else None
+        if self.adapter is not None:
+            overrun = fuel is not None and fuel * 1e6 < self.cfg.guard.fuel_min_mg and not used_stale
+            fi_raw = v.get("intake_o2") if self._intake_mapped else self.adapter.reference
+            if self.adapter.update(overrun, fe_meas, fi_raw):
+                log.info("O2 offsets learned in overrun", extra=self.offsets())
+                if self.diag is not None:
+                    self.diag.clear()  # sensors re-referenced: judge the correction afresh
+            elif self.adapter.implausible:
+                freeze |= Freeze.DIAGNOSTIC
+            if fe_meas is not None:
+                fe_meas = self.adapter.correct_exhaust(fe_meas)
+        if self.diag is not None and self.diag.active:
+            freeze |= Freeze.DIAGNOSTIC
         if speed is None or fuel is None:
             freeze |= Freeze.STALE
         else:
@@ -140,9 +221,18 @@ class Learner:
                 self.cell = cell
                 self.steady.reset()
                 freeze |= Freeze.NOT_STEADY
+        if self.auto:
+            self._apply_designs()
+            if self.cell not in self.designs:
+                self._request_design(self.cell, v)
+                if not freeze:
+                    freeze |= Freeze.NOT_STEADY  # no learning until the cell's gains are designed
         eilc = self.eilc(self.cell)
         learn = self.warmup.update(freeze == 0)
         theta = eilc.step(error, learn=learn)
+        if learn and self.diag is not None and self.diag.update(theta, eilc.mean_theta()):
+            log.error("diagnostic: implausible correction, learning frozen",
+                      extra={"reason": self.diag.reason, "cell": self.cell})
 
         # advance the model for the next cycle
         self._advance(s, used_stale)
@@ -160,6 +250,8 @@ class Learner:
         args = (v["intake_pressure"], v["intake_temp"], v["exhaust_pressure"], v["exhaust_temp"],
                 v["engine_speed"], self.eta_v)
         f_i, m_f = v["intake_o2"], v["fuel_desired"]
+        if self.adapter is not None and self._intake_mapped:
+            f_i = self.adapter.correct_intake(f_i)
         try:
             if not self.model_valid:
                 # (re)start at the steady state of these inputs: the engine is assumed steady

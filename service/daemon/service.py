@@ -33,7 +33,7 @@ from railcal.errors import BusError, StateError
 log = logging.getLogger("railcal.daemon")
 
 LEARN_STATE = {"init": 0, "learning": 1, "frozen": 2, "fault": 3, "disabled": 4}
-FAULT_E2E, FAULT_TIMEOUT, FAULT_THETA_LIMIT, FAULT_TX = 0x02, 0x04, 0x08, 0x40
+FAULT_E2E, FAULT_TIMEOUT, FAULT_THETA_LIMIT, FAULT_TX, FAULT_DIAGNOSTIC = 0x02, 0x04, 0x08, 0x40, 0x80
 
 
 @dataclass
@@ -69,10 +69,12 @@ class Daemon:
         for p in report.problems:
             log.error("state file invalid", extra={"problem": p})
         patterns: dict[int, list[float]] = {}
+        offsets: dict[str, float] = {}
         self.seq = 0
         if report.state is not None:
             if report.state.cycles_per_iteration == lc.cycles_per_iteration:
                 patterns = report.state.cells
+                offsets = report.state.offsets
                 log.info("state restored", extra={"file": report.used, "seq": report.state.seq,
                                                   "cells": len(patterns)})
             else:
@@ -82,7 +84,7 @@ class Daemon:
         elif not report.problems:
             log.info("no learned state yet", extra={"dir": str(cfg.state.directory)})
         self.restored = report
-        self.learner = Learner(cfg, patterns)
+        self.learner = Learner(cfg, patterns, offsets=offsets)
         self.assembler = CycleAssembler({n: c.timeout_s for n, c in self.codec.channels.items()},
                                         self.codec.fixed, cfg.cycle.source)
         self.edge = BusEdge(cfg.bus, self.codec.kernel_filters(), bus_factory)
@@ -248,6 +250,8 @@ class Daemon:
             bits |= FAULT_THETA_LIMIT
         if self.edge.stats.tx_failed:
             bits |= FAULT_TX
+        if self.learner.diag is not None and self.learner.diag.active:
+            bits |= FAULT_DIAGNOSTIC
         return bits
 
     def _send_status(self) -> None:
@@ -275,7 +279,7 @@ class Daemon:
     def learned_state(self) -> LearnedState:
         return LearnedState(self.cfg.learning.cycles_per_iteration, self.learner.patterns(),
                             {c: e.updates // self.cfg.learning.cycles_per_iteration
-                             for c, e in self.learner.cells.items()})
+                             for c, e in self.learner.cells.items()}, self.learner.offsets())
 
     def save_state(self) -> None:
         st = self.learned_state()

@@ -69,6 +69,8 @@ def encode_state(state: LearnedState) -> bytes:
 def decode_state(raw: bytes) -> LearnedState:
     """Parse and verify one generation; raises ValueError when it is not valid."""
     doc = json.loads(raw)
+    if not isinstance(doc, dict) or not isinstance(doc.get("body"), dict):
+        raise ValueError("not a railcal state document (JSON object with a body expected)")
     if doc.get("format") != FORMAT:
         raise ValueError(f"unknown format {doc.get('format')!r}")
     body = doc["body"]
@@ -105,8 +107,8 @@ class StateStore:
             try:
                 st = decode_state(p.read_bytes())
                 valid.append((st.seq, name, st))
-            except (ValueError, KeyError, TypeError, UnicodeDecodeError) as exc:
-                aside = p.with_name(f"{name}.corrupt-{int(time.time())}")
+            except (ValueError, KeyError, TypeError, AttributeError, UnicodeDecodeError) as exc:
+                aside = p.with_name(f"{name}.corrupt-{time.strftime('%Y%m%dT%H%M%S')}-{time.time_ns() % 10**9:09d}")
                 try:
                     os.replace(p, aside)
                     problems.append(f"{name}: {exc}; kept aside as {aside.name}")
