@@ -24,7 +24,7 @@ def stopped_fields(text: str) -> dict[str, str]:
 
 def test_lambda_message_stops_then_resumes(tmp_path):
     cfg = write_config(tmp_path)
-    d = daemon(cfg, tmp_path, wait=False)
+    d = daemon(cfg, tmp_path)
     e = Proc(["railcal", "ecu-sim", "-s", "paper-case1", "--interface", "socketcan", "--channel", "vcan0",
               "--speed", str(SPEED), "--cycles", "460", "--lockstep-ms", "300", "--mute", "LAMBDA_Status@250-299",
               "--json", str(tmp_path / "ecu.json"), "--csv", str(tmp_path / "ecu.csv")], tmp_path / "ecu-muted.log")

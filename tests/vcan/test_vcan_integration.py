@@ -120,9 +120,8 @@ def test_closed_loop_converges_candump_status_monitor(tmp_path, candump):
     CLI diagnostics (status, monitor) work against the live bus while it runs."""
     cfg = write_config(tmp_path)
     cap = candump("vcan0")
-    d = daemon(cfg, tmp_path, wait=False)  # both start at once: the daemon counts its own valid cycles
+    d = daemon(cfg, tmp_path)
     e = ecu_sim(tmp_path, 600)
-    wait_open(d)
     # diagnostics while the loop runs (after the first state save, so status shows a cell)
     assert wait_for(lambda: any((tmp_path / "state").glob("state-*.json")) or e.p.poll() is not None, 240), tail(d)
     mon = subprocess.Popen(["railcal", "monitor", "--config", str(cfg), "--json", "--duration", "3"],
@@ -168,9 +167,8 @@ def test_closed_loop_converges_candump_status_monitor(tmp_path, candump):
 
 def test_daemon_killed_ecu_falls_back_then_restart_resumes(tmp_path):
     cfg = write_config(tmp_path)
-    d = daemon(cfg, tmp_path, wait=False)
+    d = daemon(cfg, tmp_path)
     e = ecu_sim(tmp_path, 100000, lockstep=False)
-    wait_open(d)
     store = StateStore(tmp_path / "state")
     # learn until a few iterations are persisted
     assert wait_for(lambda: (st := store.load().state) is not None and st.iterations.get(0, 0) >= 8, 180), d.text()
@@ -209,9 +207,8 @@ def test_daemon_killed_ecu_falls_back_then_restart_resumes(tmp_path):
 
 def test_interface_down_up_daemon_recovers_without_restart(tmp_path):
     cfg = write_config(tmp_path)
-    d = daemon(cfg, tmp_path, wait=False)
+    d = daemon(cfg, tmp_path)
     e = ecu_sim(tmp_path, 100000, lockstep=False)
-    wait_open(d)
     assert wait_for(lambda: "learning=True" in d.text() or _learning_rows(tmp_path) > 20, 120), d.text()
     n_before = len(read_csv(tmp_path / "cycles.csv"))
     subprocess.run(["ip", "link", "set", "vcan0", "down"], check=True)
