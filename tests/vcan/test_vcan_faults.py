@@ -5,6 +5,8 @@ the lambda message stopping and resuming, and a flood of unrelated traffic at fu
 from __future__ import annotations
 
 import json
+import tempfile
+from pathlib import Path
 import re
 import shutil
 import signal
@@ -51,8 +53,15 @@ def test_lambda_message_stops_then_resumes(tmp_path):
 
 @pytest.mark.skipif(shutil.which("cangen") is None, reason="cangen (can-utils) not installed")
 def test_unrelated_flood_at_full_rate_loses_no_relevant_frame(tmp_path):
-    cfg = write_config(tmp_path)
-    d = daemon(cfg, tmp_path)
+    """Also: the daemon runs as nobody with no capabilities (AF_CAN raw sockets need none)."""
+    shared = Path(tempfile.mkdtemp(prefix="railcal-unpriv-"))
+    shared.chmod(0o777)
+    cfg = write_config(shared)
+    d = daemon(cfg, shared, unprivileged=True)
+    status = Path(f"/proc/{d.p.pid}/status").read_text()
+    uid_line = next(l for l in status.splitlines() if l.startswith("Uid:"))
+    assert uid_line.split()[1] != "0", uid_line
+    assert next(l for l in status.splitlines() if l.startswith("CapEff:")).split()[1] == "0000000000000000"
     flood = subprocess.Popen(["cangen", "vcan0", "-g", "0", "-e", "-I", "r", "-L", "8", "-D", "r", "-i"],
                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
@@ -61,7 +70,8 @@ def test_unrelated_flood_at_full_rate_loses_no_relevant_frame(tmp_path):
     finally:
         flood.send_signal(signal.SIGINT)
         flood.wait(10)
-    assert d.stop() == 0
+    assert d.stop() == 0, tail(d)
+    assert list((shared / "state").glob("state-*.json"))  # nobody could write its state
     f = stopped_fields(d.text())
     assert int(f["kernel_drops"]) == 0, f
     assert int(f["e2e_lost"]) == 0, f
@@ -69,3 +79,4 @@ def test_unrelated_flood_at_full_rate_loses_no_relevant_frame(tmp_path):
     summary = json.loads((tmp_path / "ecu.json").read_text())
     assert summary["fallbacks"] == 0
     assert abs(summary["fuel_mg_after"] / 20.0 - 1) < 0.01, summary
+    shutil.rmtree(shared, ignore_errors=True)

@@ -8,6 +8,7 @@ emulated machine; gains (-4.5, 0) shorten the run (criterion holds, SPEC 9 "bala
 from __future__ import annotations
 
 import csv
+import shutil
 import json
 import os
 import signal
@@ -73,9 +74,15 @@ def ecu_sim(tmp: Path, cycles: int, name: str = "ecu", lockstep: bool = True) ->
     return Proc(args, tmp / f"{name}.log")
 
 
-def daemon(cfg: Path, tmp: Path, name: str = "daemon", wait: bool = True) -> Proc:
-    """Start `railcal run`; with ``wait``, until its bus is open (Python starts slowly under emulation)."""
-    d = Proc(["railcal", "run", "--config", str(cfg)], tmp / f"{name}.log")
+UNPRIV = ["setpriv", "--reuid=nobody", "--regid=nogroup", "--clear-groups", "--inh-caps=-all", "--bounding-set=-all"]
+
+
+def daemon(cfg: Path, tmp: Path, name: str = "daemon", wait: bool = True, unprivileged: bool = False) -> Proc:
+    """Start `railcal run`; with ``wait``, until its bus is open (Python starts slowly under emulation).
+
+    ``unprivileged``: as user nobody without any capability (AF_CAN raw sockets need none)."""
+    d = Proc((UNPRIV if unprivileged else []) + [shutil.which("railcal") or "railcal", "run", "--config", str(cfg)],
+             tmp / f"{name}.log")
     if wait:
         wait_open(d)
     return d
