@@ -1,7 +1,7 @@
 """Integration on a real SocketCAN bus (vcan0 in the VM): `railcal ecu-sim` and `railcal run` as
 separate OS processes, exactly as on a bench PC with can0.
 
-Speed factor 4 and lockstep in the ECU simulator keep the closed loop deterministic on a slow,
+Speed factor 2 and lockstep in the ECU simulator keep the closed loop deterministic on a slow,
 emulated machine; gains (-4.5, 0) shorten the run (criterion holds, SPEC 9 "balanced" gains).
 """
 
@@ -25,7 +25,7 @@ from railcal.daemon.state import StateStore
 
 pytestmark = pytest.mark.vcan
 
-SPEED = 4.0
+SPEED = 2.0
 DB = cantools.database.load_file(str(resources.files("railcal.dbc") / "railcal.dbc"), strict=True)
 THETA = DB.get_message_by_name("RC_Theta")
 
@@ -206,9 +206,9 @@ def test_daemon_killed_ecu_falls_back_then_restart_resumes(tmp_path):
     for th in theta[back:back + 10]:
         assert min(abs(th - r) for r in restored) < 1.5e-4, (th, restored)
     assert min(abs(th - expected_theta) for th in theta[back:back + 10]) < 1.5e-4
-    # the fallback came within the timeout (500 ms engine time = 125 ms at 4x) after the kill,
+    # the fallback came within the timeout (500 ms engine time) after the kill,
     # plus one cycle and the emulated machine's scheduling slack
-    assert wall[first_fb] - t_kill < 0.125 + 0.025 + 1.0, wall[first_fb] - t_kill
+    assert wall[first_fb] - t_kill < (0.5 + 0.1) / SPEED + 1.0, wall[first_fb] - t_kill
     assert "theta frames timed out" in e.text()
 
 
