@@ -314,6 +314,7 @@ class Daemon:
         return {
             "frames_rx": e.rx, "frames_tx": e.tx, "frames_rejected": c.rejections.total,
             "rejected_by_reason": dict(c.rejections.by_reason), "rejected_by_input": dict(c.rejections.by_input),
+            "frames_by_message": {d.message.name: d.frames for d in c._all()},
             "frames_unknown": c.unknown_frames, "kernel_drops": e.kernel_drops, "e2e_lost": self.e2e_lost_frames(), "tx_failed": e.tx_failed,
             "tx_retries": e.tx_retries, "bus_lost": e.lost, "bus_reopens": e.reopens,
             "error_frames": e.error_frames, "model_rejections": self.learner.model_rejections,
