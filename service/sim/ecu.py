@@ -83,16 +83,16 @@ class EcuSimulator:
         # engine-time timeout; a floor in wall time keeps a loaded machine from faking a lost daemon
         self.timeout = max(theta_timeout_s, min_timeout_wall_s * speed)
         self.lockstep = lockstep_s
-        self.mute = dict(mute or {})
-        for name in self.mute:
-            if name not in self.msgs:
-                raise ValueError(f"mute: unknown message {name!r} (known: {', '.join(SENDS)})")
         self.theta_ref: int | None = None
         self.lockstep_waits = 0
         self.lockstep_misses = 0
         self.inj_frac = injection_fraction
         self.db = cantools.database.load_file(str(dbc_path or bench_dbc_path()), strict=True)
         self.msgs = {n: self.db.get_message_by_name(n) for n in SENDS}
+        self.mute = dict(mute or {})
+        for name in self.mute:
+            if name not in self.msgs:
+                raise ValueError(f"mute: unknown message {name!r} (known: {', '.join(SENDS)})")
         self.protect = {n: E2EProtector(layout_from_message(m)) for n, m in self.msgs.items()
                         if layout_from_message(m) is not None}
         self.theta_msg = self.db.get_message_by_name("RC_Theta")

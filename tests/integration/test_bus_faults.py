@@ -105,3 +105,28 @@ def test_daemon_process_has_no_network_listener(tmp_path):
     finally:
         p.kill()
         p.wait()
+
+
+def test_ecu_sim_mute_silences_one_message_for_a_cycle_window():
+    from railcal.scenario import load_scenario
+    from railcal.sim.ecu import EcuSimulator
+
+    class Collect:
+        def __init__(self):
+            self.frames = []
+
+        def send(self, msg):
+            self.frames.append(msg)
+
+    col = Collect()
+    sim = EcuSimulator(load_scenario("paper-case1"), col, mute={"LAMBDA_Status": (3, 5)})
+    sim.initialise()
+    t = 0.0
+    per_cycle = []
+    for k in range(8):
+        col.frames.clear()
+        t += sim.cycle_unpaced(k, t)
+        per_cycle.append(sum(1 for m in col.frames if m.arbitration_id == 0xD0))
+    assert per_cycle == [1, 1, 1, 0, 0, 0, 1, 1]
+    with pytest.raises(ValueError, match="unknown message"):
+        EcuSimulator(load_scenario("paper-case1"), col, mute={"NOPE": (0, 1)})
