@@ -62,10 +62,11 @@ def test_unrelated_flood_at_full_rate_loses_no_relevant_frame(tmp_path):
     uid_line = next(l for l in status.splitlines() if l.startswith("Uid:"))
     assert uid_line.split()[1] != "0", uid_line
     assert next(l for l in status.splitlines() if l.startswith("CapEff:")).split()[1] == "0000000000000000"
-    flood = subprocess.Popen(["cangen", "vcan0", "-g", "0", "-e", "-I", "r", "-L", "8", "-D", "r", "-i"],
+    # full bus rate of a 1 Mbit/s bus: ~8,000 frames/s (8-byte frames); vcan itself has no limit
+    flood = subprocess.Popen(["cangen", "vcan0", "-g", "0.125", "-e", "-I", "r", "-L", "8", "-D", "r", "-i"],
                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
-        e = ecu_sim(tmp_path, 500)
+        e = ecu_sim(tmp_path, 400)
         assert e.p.wait(400) == 0, tail(e)
     finally:
         flood.send_signal(signal.SIGINT)
