@@ -34,7 +34,8 @@ def command(
     logs.setup("info")
     scn = load_scenario(scenario)
     try:
-        bus = can.Bus(interface=interface, channel=channel)
+        # like a real ECU, listen only to RC_Theta (kernel filter on socketcan)
+        bus = can.Bus(interface=interface, channel=channel, can_filters=EcuSimulator.receive_filters())
     except (can.CanError, OSError, ValueError) as exc:
         fail(f"cannot open {interface}:{channel}: {exc}")
     mutes = {}

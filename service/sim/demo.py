@@ -74,7 +74,7 @@ def run_demo(scn: Scenario, cycles: int, speed: float, state_dir: Path,
     thread = threading.Thread(target=daemon.run, name="railcal-daemon", daemon=True)
     thread.start()
     daemon.edge.up.wait(5.0)
-    with can.Bus(interface="virtual", channel=channel) as bus:
+    with can.Bus(interface="virtual", channel=channel, can_filters=EcuSimulator.receive_filters()) as bus:
         ecu = EcuSimulator(scn, bus, speed=speed, min_timeout_wall_s=0.25, lockstep_s=0.25)
         rec = ecu.run(cycles, progress)
     daemon.stop()

@@ -114,6 +114,14 @@ class EcuSimulator:
         self.et_s = 0.0
         self._bounds = np.cumsum([p.cycles for p in scn.points])
 
+    @staticmethod
+    def receive_filters(dbc_path: Path | None = None) -> list[dict]:
+        """python-can filters for what the ECU listens to: RC_Theta only."""
+        db = cantools.database.load_file(str(dbc_path or bench_dbc_path()), strict=True)
+        m = db.get_message_by_name("RC_Theta")
+        return [{"can_id": m.frame_id, "can_mask": 0x1FFFFFFF if m.is_extended_frame else 0x7FF,
+                 "extended": m.is_extended_frame}]
+
     # -- operating point ---------------------------------------------------------------------------
     def point(self, k: int) -> OperatingPoint:
         i = int(np.searchsorted(self._bounds, k, side="right"))
