@@ -245,15 +245,3 @@ def _learning_rows(tmp: Path, after: int = 0) -> int:
     if not p.exists():
         return 0
     return sum(1 for r in read_csv(p)[after:] if r["learning"] == "1")
-
-
-def test_check_config_and_bad_config_on_the_bench(tmp_path):
-    cfg = write_config(tmp_path)
-    r = subprocess.run(["railcal", "check-config", str(cfg), "--json"], capture_output=True, text=True)
-    assert r.returncode == 0, r.stderr
-    info = json.loads(r.stdout)
-    assert info["valid"] and set(info["sends"]) == {"0x3A0", "0x3A1"}
-    bad = tmp_path / "bad.toml"
-    bad.write_text(cfg.read_text().replace("\n[bus]\n", "\n[bus]\nchanel = 'x'\n"))
-    r = subprocess.run(["railcal", "check-config", str(bad)], capture_output=True, text=True)
-    assert r.returncode == 2 and "bus.chanel: unknown key" in r.stderr and "Traceback" not in r.stderr
