@@ -44,9 +44,11 @@ _TS = struct.Struct("@ll")
 _U32 = struct.Struct("@I")
 _ANC = socket.CMSG_SPACE(_TS.size) + socket.CMSG_SPACE(_U32.size)
 _TIMEVAL = struct.Struct("@ll")
+_TXFRAME = struct.Struct("=IBB1xB8s")  # python-can's build_can_frame() layout for a classic frame
 _SOL_SOCKET = socket.SOL_SOCKET
 RX_WAIT_S = 0.2
 """longest a reader waits in one receive call before it looks at its stop flag"""
+
 
 BUS_LOST = "bus-lost"
 BUS_BACK = "bus-back"
@@ -270,7 +272,12 @@ class BusEdge:
                 self.stats.tx_bus_down += 1
                 return False
             try:
-                bus.send(msg)
+                sock = self._sock
+                if sock is not None and not (msg.is_fd or msg.is_remote_frame or msg.is_error_frame) \
+                        and len(msg.data) <= 8:
+                    self._send_raw(sock, msg)
+                else:
+                    bus.send(msg)
                 self.stats.tx += 1
                 return True
             except (can.CanError, OSError) as exc:
@@ -288,6 +295,20 @@ class BusEdge:
                 return False
         return False
 
+    @staticmethod
+    def _send_raw(sock: socket.socket, msg: can.Message) -> None:
+        """What python-can's ``SocketcanBus.send(msg)`` does for a classic data frame (same bytes, same
+        errno on failure), without its select() for writability and its per-frame debug logging:
+        one non-blocking send()."""
+        can_id = msg.arbitration_id | CAN_EFF_FLAG if msg.is_extended_id else msg.arbitration_id
+        data = bytes(msg.data)
+        try:
+            sent = sock.send(_TXFRAME.pack(can_id, len(data), 0, msg.dlc, data), socket.MSG_DONTWAIT)
+        except BlockingIOError:  # python-can: the socket is not writable -> "Transmit buffer full"
+            raise can.CanOperationError("Transmit buffer full") from None
+        if sent != _TXFRAME.size:
+            raise can.CanOperationError("Transmit buffer full")
+
     # -- reader thread -------------------------------------------------------------------------------
     def start_reader(self, out: "queue.SimpleQueue") -> None:
         """Read continuously into ``out`` (frames, plus BUS_LOST/BUS_BACK markers)."""
@@ -304,41 +325,59 @@ class BusEdge:
                     out.put(msg)
             return
         # socketcan: one blocking recvmsg per frame (SO_RCVTIMEO bounds the wait); the common case
-        # (classic frame, timestamp only) is inlined, everything else goes through _frame().
+        # (classic data frame) is inlined, everything else goes through _frame().
         recvmsg, put, stats, stopped = sock.recvmsg, out.put, self.stats, self._stop.is_set
         unpack_frame, unpack_ts, channel, new = _FRAME.unpack, _TS.unpack_from, self.cfg.channel, _new_frame
-        anc_size, sol, ts_type, frame_size = _ANC, _SOL_SOCKET, SO_TIMESTAMPNS, _FRAME.size
-        special = CAN_EFF_FLAG | CAN_RTR_FLAG | CAN_ERR_FLAG
-        while not stopped():
+        anc_size, sol, ts_type, ovfl_type, frame_size = _ANC, _SOL_SOCKET, SO_TIMESTAMPNS, SO_RXQ_OVFL, _FRAME.size
+        unpack_u32 = _U32.unpack_from
+        rtr_err, eff, eff_mask = CAN_RTR_FLAG | CAN_ERR_FLAG, CAN_EFF_FLAG, CAN_EFF_MASK
+        while True:
             try:
                 cf, anc, flags, addr = recvmsg(72, anc_size)
-            except (BlockingIOError, InterruptedError):
-                continue  # SO_RCVTIMEO expired: look at the stop flag
+            except (BlockingIOError, InterruptedError):  # SO_RCVTIMEO expired
+                if stopped():
+                    return
+                continue
             except OSError as exc:
                 raise BusError(f"receive failed: {exc}") from exc
-            if len(anc) == 1 and len(cf) == frame_size:
-                level, typ, tsdata = anc[0]
-                if level == sol and typ == ts_type:
-                    can_id, length, data = unpack_frame(cf)
-                    if not can_id & special:
-                        sec, ns = unpack_ts(tsdata)
-                        m = new(RxFrame)
-                        m.timestamp = sec + ns * 1e-9
+            stats.rx += 1
+            if len(cf) == frame_size:
+                can_id, length, data = unpack_frame(cf)
+                if not can_id & rtr_err:
+                    ts = None
+                    for level, typ, cdata in anc:
+                        if level == sol:
+                            if typ == ts_type:
+                                sec, ns = unpack_ts(cdata)
+                                ts = sec + ns * 1e-9
+                            elif typ == ovfl_type:
+                                total = unpack_u32(cdata)[0]
+                                if total != self._ovfl_last:
+                                    stats.kernel_drops += (total - self._ovfl_last) & 0xFFFFFFFF
+                                    self._ovfl_last = total
+                    m = new(RxFrame)
+                    m.timestamp = ts if ts is not None else time.time()
+                    if can_id & eff:
+                        m.arbitration_id = can_id & eff_mask
+                        m.is_extended_id = True
+                    else:
                         m.arbitration_id = can_id
                         m.is_extended_id = False
-                        m.is_remote_frame = False
-                        m.is_error_frame = False
-                        m.dlc = length
-                        m.data = data if length == 8 else data[:length]
-                        m.channel = channel
-                        stats.rx += 1
-                        put(m)
-                        continue
+                    m.is_remote_frame = False
+                    m.is_error_frame = False
+                    m.dlc = length
+                    m.data = data if length == 8 else data[:length]
+                    m.channel = channel
+                    put(m)
+                    if stopped():
+                        return
+                    continue
             msg = self._frame(cf, anc, flags, addr)
-            stats.rx += 1
             if msg.is_error_frame:
                 self._error_frame(msg)
             put(msg)
+            if stopped():
+                return
 
     def _reader(self, out: "queue.SimpleQueue") -> None:
         lo, hi = self.cfg.reopen_backoff_s

@@ -384,16 +384,23 @@ def _signal_source(sig, length: int) -> tuple[str, list[str]] | None:
     if lsb < 0 or lsb + n > 8 * length:
         return None
     mask = (1 << n) - 1
-    body = [f"r = ({word} >> {lsb}) & {mask}" if lsb else f"r = {word} & {mask}"]
-    if sig.is_signed:
-        body.append(f"if r >= {1 << (n - 1)}: r -= {1 << n}")
-    scale, offset = _literal(getattr(conv, "scale", None)), _literal(getattr(conv, "offset", None))
+    bits = f"({word} >> {lsb}) & {mask}" if lsb else f"{word} & {mask}"
+    scale_v, offset_v = getattr(conv, "scale", None), getattr(conv, "offset", None)
+    scale, offset = _literal(scale_v), _literal(offset_v)
     if scale is None or offset is None:
         return None
+    # cantools: raw * scale + offset. "+ 0" is left out only where it cannot change the result
+    # (it turns -0.0 into 0.0, and r * scale is -0.0 only for r == 0 with a negative scale).
     if scale == "1" and offset == "0":
-        body.append("p = r")
+        expr = "{r}"
+    elif offset_v == 0 and scale_v > 0:
+        expr = "{r} * " + scale
     else:
-        body.append(f"p = r * {scale} + {offset}")
+        expr = "{r} * " + scale + " + " + offset
+    if sig.is_signed:
+        body = [f"r = {bits}", f"if r >= {1 << (n - 1)}: r -= {1 << n}", "p = " + expr.format(r="r")]
+    else:
+        body = ["p = " + expr.format(r=f"({bits})" if expr != "{r}" else bits)]
     return word, body
 
 
@@ -436,7 +443,7 @@ _CHANNEL_TEMPLATE = """\
 _E2E_TEMPLATE = """\
         {crc}
         if c == data[{crc_byte}]:
-            n = (data[{cnt_byte}] >> {cnt_shift}) & 15
+            n = {cnt_expr}
             lc = chk._last_counter
             if n <= {cmax} and lc is not None and (n - lc) % {cmod} == 1:
                 chk._last_counter = n
@@ -512,8 +519,9 @@ def _compile(dec: FrameDecoder, rej: Callable[[str, str], None],
         pos = [i for i in range(lay.length) if i != lay.crc_byte]
         k = _CRC_TABLE[_CRC_TABLE[lay.data_id & 0xFF] ^ (lay.data_id >> 8)]
         crc = [f"c = T[{k} ^ data[{pos[0]}]]"] + [f"c = T[c ^ data[{i}]]" for i in pos[1:]]
+        cnt = f"data[{lay.counter_byte}]" + (f" >> {lay.counter_shift}" if lay.counter_shift else "")
         lines.append(_E2E_TEMPLATE.format(crc="\n        ".join(crc), crc_byte=lay.crc_byte,
-                                          cnt_byte=lay.counter_byte, cnt_shift=lay.counter_shift,
+                                          cnt_expr=f"({cnt}) & 15" if lay.counter_shift else f"{cnt} & 15",
                                           cmax=COUNTER_MAX, cmod=COUNTER_MAX + 1).rstrip("\n"))
     lines += ["        " + s for s in word_lines + extract]
     lines += ["        dec.frames += 1", "        out = []"]

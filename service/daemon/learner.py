@@ -158,6 +158,15 @@ class Learner:
         """theta currently in force (held value when frozen; 1.0 before anything was learned)."""
         return self.last.theta if self.last else self.eilc(self.cell).theta
 
+    def restart_after_gap(self) -> None:
+        """After a bus outage: the model restarts from its steady state, steadiness and warm-up
+        start again, and no error from before the gap is used (the iteration alignment is lost)."""
+        self.model_valid = False
+        self.steady.reset()
+        self.warmup.good = 0
+        for e in self.cells.values():
+            e.load_pattern(e.pattern())
+
     # -- per cycle ---------------------------------------------------------------------------------
     def cycle(self, s: CycleSample, trusted: bool = True) -> CycleResult:
         """Process one engine cycle sample; never raises for bad data (it freezes instead)."""

@@ -207,6 +207,7 @@ class Daemon:
     def _bus_lost(self) -> None:
         self.bus_down = True
         self.learner.external_freeze |= Freeze.BUS
+        self.learner.restart_after_gap()
         self.assembler.forget()
         log.warning("learning frozen: bus lost")
 

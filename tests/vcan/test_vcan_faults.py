@@ -31,7 +31,8 @@ def test_lambda_message_stops_then_resumes(tmp_path):
               "--speed", str(SPEED), "--cycles", "460", "--lockstep-ms", "300", "--mute", "LAMBDA_Status@250-299",
               "--json", str(tmp_path / "ecu.json"), "--csv", str(tmp_path / "ecu.csv")], tmp_path / "ecu-muted.log")
     assert e.p.wait(400) == 0, tail(e)
-    assert d.stop() == 0, tail(d)
+    rc = d.stop()
+    assert rc == 0, (rc, tail(d))
     assert "bus open" in d.text()
     rows = read_csv(tmp_path / "cycles.csv")
     by_counter = {int(r["counter"]): r for r in rows if r["counter"]}

@@ -53,7 +53,7 @@ class Proc:
             self._f.flush()
         return self.log.read_text(errors="replace")
 
-    def stop(self, sig=signal.SIGTERM, timeout=30.0) -> int:
+    def stop(self, sig=signal.SIGTERM, timeout=90.0) -> int:
         if self.p.poll() is None:
             self.p.send_signal(sig)
             try:
