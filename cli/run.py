@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import faulthandler
 import signal
 from pathlib import Path
 from typing import Annotated, Optional
@@ -32,6 +33,9 @@ def command(
     daemon = Daemon(cfg, base_dir=config.parent)
 
     def _stop(signum, _frame):
+        # a stop is always bounded: if the process has not finished 20 s later, every thread's
+        # stack goes to stderr (the journal) and it exits with status 1
+        faulthandler.dump_traceback_later(20.0, exit=True)
         daemon.stop()
 
     signal.signal(signal.SIGTERM, _stop)
