@@ -3,7 +3,9 @@ thread, send with bounded retries, and reopen it with bounded backoff when it di
 
 On socketcan the receive path reads the raw socket python-can set up (``recvmsg`` with
 SO_TIMESTAMPNS and SO_RXQ_OVFL), so the kernel's drop counter is known and no frame is lost
-to a slow Python reader without it being counted.
+to a slow Python reader without it being counted. The reader thread's loop makes one system call
+per frame: a blocking ``recvmsg`` whose wait is bounded by SO_RCVTIMEO (no ``select`` first), and
+it builds an :class:`RxFrame` (a ``can.Message`` created without ``Message.__init__``) per frame.
 """
 
 from __future__ import annotations
@@ -41,6 +43,12 @@ _FDFRAME = struct.Struct("=IBB2x64s")
 _TS = struct.Struct("@ll")
 _U32 = struct.Struct("@I")
 _ANC = socket.CMSG_SPACE(_TS.size) + socket.CMSG_SPACE(_U32.size)
+_TIMEVAL = struct.Struct("@ll")
+_TXFRAME = struct.Struct("=IBB1xB8s")  # python-can's build_can_frame() layout for a classic frame
+_SOL_SOCKET = socket.SOL_SOCKET
+RX_WAIT_S = 0.2
+"""longest a reader waits in one receive call before it looks at its stop flag"""
+
 
 BUS_LOST = "bus-lost"
 BUS_BACK = "bus-back"
@@ -60,6 +68,21 @@ class BusStats:
     restarted: int = 0
     reopens: int = 0
     lost: int = 0
+
+
+class RxFrame(can.Message):
+    """A received classic CAN frame: a :class:`can.Message` built field by field (about 5x cheaper
+    than ``can.Message(...)``). ``data`` is ``bytes``; ``is_fd``, ``is_rx``, ``bitrate_switch`` and
+    ``error_state_indicator`` are fixed by the class (False, True, False, False) and read-only."""
+
+    __slots__ = ()
+    is_fd = False
+    is_rx = True
+    bitrate_switch = False
+    error_state_indicator = False
+
+
+_new_frame = object.__new__
 
 
 def describe_error_frame(msg: can.Message) -> list[str]:
@@ -99,6 +122,7 @@ class BusEdge:
         self._lock = threading.Lock()
         self.stats = BusStats()
         self._ovfl_last = 0
+        self._blocking_rx = False
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.up = threading.Event()
@@ -127,8 +151,17 @@ class BusEdge:
             except OSError as exc:
                 bus.shutdown()
                 raise BusError(f"{c.channel}: socket options SO_RCVBUF/SO_RXQ_OVFL refused: {exc}") from exc
+        blocking_rx = False
+        if sock is not None and sock.gettimeout() is None:
+            try:  # bounded blocking receive: the reader needs no select() per frame
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVTIMEO,
+                                _TIMEVAL.pack(int(RX_WAIT_S), int(RX_WAIT_S % 1 * 1e6)))
+                blocking_rx = True
+            except OSError:
+                pass
         with self._lock:
             self.bus, self._sock, self._ovfl_last = bus, sock, 0
+            self._blocking_rx = blocking_rx
         self.up.set()
         log.info("bus open", extra={"interface": c.interface, "channel": c.channel,
                                     "filters": len(self.filters or [])})
@@ -179,35 +212,46 @@ class BusEdge:
         r, _, _ = select.select([sock], [], [], timeout)
         if not r:
             return None
-        cf, anc, _flags, addr = sock.recvmsg(72, _ANC)
+        return self._frame(*sock.recvmsg(72, _ANC))
+
+    def _frame(self, cf: bytes, anc: list, _flags: int = 0, _addr: object = None) -> can.Message:
+        """The frame of one ``recvmsg`` result (timestamp and kernel drop count from its ancillary data)."""
         ts = None
         for level, typ, data in anc:
-            if level == socket.SOL_SOCKET and typ == SO_TIMESTAMPNS:
-                sec, ns = _TS.unpack_from(data)
-                ts = sec + ns * 1e-9
-            elif level == socket.SOL_SOCKET and typ == SO_RXQ_OVFL:
-                total = _U32.unpack_from(data)[0]
-                if total != self._ovfl_last:
-                    self.stats.kernel_drops += (total - self._ovfl_last) & 0xFFFFFFFF
-                    self._ovfl_last = total
+            if level == _SOL_SOCKET:
+                if typ == SO_TIMESTAMPNS:
+                    sec, ns = _TS.unpack_from(data)
+                    ts = sec + ns * 1e-9
+                elif typ == SO_RXQ_OVFL:
+                    total = _U32.unpack_from(data)[0]
+                    if total != self._ovfl_last:
+                        self.stats.kernel_drops += (total - self._ovfl_last) & 0xFFFFFFFF
+                        self._ovfl_last = total
         if len(cf) == 72:
             can_id, length, fdflags, data = _FDFRAME.unpack(cf)
-            is_fd = True
-        else:
-            can_id, length, data = _FRAME.unpack(cf)
-            is_fd = False
-        return can.Message(
-            timestamp=ts if ts is not None else time.time(),
-            arbitration_id=can_id & CAN_EFF_MASK,
-            is_extended_id=bool(can_id & CAN_EFF_FLAG),
-            is_remote_frame=bool(can_id & CAN_RTR_FLAG),
-            is_error_frame=bool(can_id & CAN_ERR_FLAG),
-            is_fd=is_fd,
-            dlc=length,
-            data=data[:length],
-            channel=self.cfg.channel,
-            check=False,
-        )
+            return can.Message(
+                timestamp=ts if ts is not None else time.time(),
+                arbitration_id=can_id & CAN_EFF_MASK,
+                is_extended_id=bool(can_id & CAN_EFF_FLAG),
+                is_remote_frame=bool(can_id & CAN_RTR_FLAG),
+                is_error_frame=bool(can_id & CAN_ERR_FLAG),
+                is_fd=True,
+                dlc=length,
+                data=data[:length],
+                channel=self.cfg.channel,
+                check=False,
+            )
+        can_id, length, data = _FRAME.unpack(cf)
+        m = _new_frame(RxFrame)
+        m.timestamp = ts if ts is not None else time.time()
+        m.arbitration_id = can_id & CAN_EFF_MASK
+        m.is_extended_id = can_id & CAN_EFF_FLAG != 0
+        m.is_remote_frame = can_id & CAN_RTR_FLAG != 0
+        m.is_error_frame = can_id & CAN_ERR_FLAG != 0
+        m.dlc = length
+        m.data = data if length == 8 else data[:length]
+        m.channel = self.cfg.channel
+        return m
 
     def _error_frame(self, msg: can.Message) -> None:
         self.stats.error_frames += 1
@@ -228,7 +272,12 @@ class BusEdge:
                 self.stats.tx_bus_down += 1
                 return False
             try:
-                bus.send(msg)
+                sock = self._sock
+                if sock is not None and not (msg.is_fd or msg.is_remote_frame or msg.is_error_frame) \
+                        and len(msg.data) <= 8:
+                    self._send_raw(sock, msg)
+                else:
+                    bus.send(msg)
                 self.stats.tx += 1
                 return True
             except (can.CanError, OSError) as exc:
@@ -246,17 +295,96 @@ class BusEdge:
                 return False
         return False
 
+    @staticmethod
+    def _send_raw(sock: socket.socket, msg: can.Message) -> None:
+        """What python-can's ``SocketcanBus.send(msg)`` does for a classic data frame (same bytes, same
+        errno on failure), without its select() for writability and its per-frame debug logging:
+        one non-blocking send()."""
+        can_id = msg.arbitration_id | CAN_EFF_FLAG if msg.is_extended_id else msg.arbitration_id
+        data = bytes(msg.data)
+        try:
+            sent = sock.send(_TXFRAME.pack(can_id, len(data), 0, msg.dlc, data), socket.MSG_DONTWAIT)
+        except BlockingIOError:  # python-can: the socket is not writable -> "Transmit buffer full"
+            raise can.CanOperationError("Transmit buffer full") from None
+        if sent != _TXFRAME.size:
+            raise can.CanOperationError("Transmit buffer full")
+
     # -- reader thread -------------------------------------------------------------------------------
     def start_reader(self, out: "queue.SimpleQueue") -> None:
         """Read continuously into ``out`` (frames, plus BUS_LOST/BUS_BACK markers)."""
         self._thread = threading.Thread(target=self._reader, args=(out,), name="railcal-rx", daemon=True)
         self._thread.start()
 
+    def _pump(self, out: "queue.SimpleQueue") -> None:
+        """Move frames from the bus into ``out`` until stopped. :raises BusError: the bus went away."""
+        sock = self._sock
+        if sock is None or not self._blocking_rx:
+            while not self._stop.is_set():
+                msg = self.recv(RX_WAIT_S)
+                if msg is not None:
+                    out.put(msg)
+            return
+        # socketcan: one blocking recvmsg per frame (SO_RCVTIMEO bounds the wait); the common case
+        # (classic data frame) is inlined, everything else goes through _frame().
+        recvmsg, put, stats, stopped = sock.recvmsg, out.put, self.stats, self._stop.is_set
+        unpack_frame, unpack_ts, channel, new = _FRAME.unpack, _TS.unpack_from, self.cfg.channel, _new_frame
+        anc_size, sol, ts_type, ovfl_type, frame_size = _ANC, _SOL_SOCKET, SO_TIMESTAMPNS, SO_RXQ_OVFL, _FRAME.size
+        unpack_u32 = _U32.unpack_from
+        rtr_err, eff, eff_mask = CAN_RTR_FLAG | CAN_ERR_FLAG, CAN_EFF_FLAG, CAN_EFF_MASK
+        while True:
+            try:
+                cf, anc, flags, addr = recvmsg(72, anc_size)
+            except (BlockingIOError, InterruptedError):  # SO_RCVTIMEO expired
+                if stopped():
+                    return
+                continue
+            except OSError as exc:
+                raise BusError(f"receive failed: {exc}") from exc
+            stats.rx += 1
+            if len(cf) == frame_size:
+                can_id, length, data = unpack_frame(cf)
+                if not can_id & rtr_err:
+                    ts = None
+                    for level, typ, cdata in anc:
+                        if level == sol:
+                            if typ == ts_type:
+                                sec, ns = unpack_ts(cdata)
+                                ts = sec + ns * 1e-9
+                            elif typ == ovfl_type:
+                                total = unpack_u32(cdata)[0]
+                                if total != self._ovfl_last:
+                                    stats.kernel_drops += (total - self._ovfl_last) & 0xFFFFFFFF
+                                    self._ovfl_last = total
+                    m = new(RxFrame)
+                    m.timestamp = ts if ts is not None else time.time()
+                    if can_id & eff:
+                        m.arbitration_id = can_id & eff_mask
+                        m.is_extended_id = True
+                    else:
+                        m.arbitration_id = can_id
+                        m.is_extended_id = False
+                    m.is_remote_frame = False
+                    m.is_error_frame = False
+                    m.dlc = length
+                    m.data = data if length == 8 else data[:length]
+                    m.channel = channel
+                    put(m)
+                    if stopped():
+                        return
+                    continue
+            msg = self._frame(cf, anc, flags, addr)
+            if msg.is_error_frame:
+                self._error_frame(msg)
+            put(msg)
+            if stopped():
+                return
+
     def _reader(self, out: "queue.SimpleQueue") -> None:
         lo, hi = self.cfg.reopen_backoff_s
         while not self._stop.is_set():
             try:
-                msg = self.recv(0.2)
+                self._pump(out)
+                return
             except BusError as exc:
                 if self._stop.is_set():
                     return
@@ -277,5 +405,3 @@ class BusEdge:
                         log.warning("bus reopen failed", extra={"error": str(exc2), "retry_in_s": min(delay * 2, hi)})
                         delay = min(delay * 2, hi)
                 continue
-            if msg is not None:
-                out.put(msg)
