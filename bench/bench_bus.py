@@ -100,10 +100,13 @@ class _ClosedLoop:
                 ecu.record.theta_rx += 1
 
 
+STREAM_VERSION = 3  # bump when the stream generators below change (cache key)
+
+
 def _source_key() -> str:
-    h = hashlib.sha256(SCENARIO.encode())
+    h = hashlib.sha256(f"{SCENARIO}:{STREAM_VERSION}".encode())
     for rel in ("service/sim/ecu.py", "dbc/railcal.dbc", "service/codec/e2e.py", "service/daemon/learner.py",
-                "service/numerics/eilc.py", "service/numerics/o2model.py", "bench/bench_bus.py"):
+                "service/numerics/eilc.py", "service/numerics/o2model.py"):
         p = ROOT / rel
         if p.exists():
             h.update(p.read_bytes())
@@ -231,8 +234,9 @@ def make_stream(name: str, build, params: dict, socketcan: bool, channel: str, c
     if log.exists() and meta.exists():
         return Stream(name, None, log, json.loads(meta.read_text()))
     frames = build()
-    for old in list(cache.glob(f"{name}-*.log")) + list(cache.glob(f"{name}-*.json")):
+    for old in sorted(cache.glob(f"{name}-*.log"), key=lambda p: p.stat().st_mtime)[:-2]:  # keep the 3 newest
         old.unlink(missing_ok=True)
+        old.with_suffix(".json").unlink(missing_ok=True)
     tmp = log.with_suffix(f".tmp{os.getpid()}")
     write_candump_log(frames, tmp, channel)
     tmp.replace(log)
@@ -358,8 +362,14 @@ def worker(spec_path: str) -> int:
 
     first, last = spec.get("mark_first"), spec.get("mark_last")
 
+    trend: list[tuple[int, float, float]] = []  # (cycles, wall, daemon threads' CPU) every 500 cycles
+
     def on_cycle(res, sample) -> None:  # noqa: ANN001
         c = sample.counter
+        if c is not None and c % 500 == 0:
+            d = holder["daemon"]
+            rx = d.edge._thread.ident if d.edge._thread is not None else None
+            trend.append((c, time.perf_counter(), thread_cpu(holder["loop_ident"]) + thread_cpu(rx)))
         if c == first and "a" not in marks:
             marks["a"] = clocks()
         elif c == last and "b" not in marks:
@@ -452,6 +462,9 @@ def worker(spec_path: str) -> int:
     c = daemon.codec
     result.update({
         "marks": marks, "counters": daemon.counters(),
+        "trend": [{"cycle": c1, "cpu_load_pct": round((u1 - u0) / (w1 - w0) * 100, 1),
+                   "cpu_ms_per_cycle": round((u1 - u0) / (c1 - c0) * 1e3, 3)}
+                  for (c0, w0, u0), (c1, w1, u1) in zip(trend, trend[1:]) if c1 > c0 and w1 > w0],
         "e2e_lost_total": sum(getattr(d, "lost_total", 0) for d in c._all()),
         "e2e_sequence_errors": sum(getattr(d, "sequence_errors", 0) for d in c._all()),
         "per_message": {d.message.name: {"frames": d.frames, "lost": getattr(d, "lost_total", None),
@@ -757,7 +770,9 @@ def latency(seen: list[tuple[float, int, bytes]]) -> dict:
             if t_eng is not None:
                 lat.append(t - t_eng)
     ms = [x * 1e3 for x in lat]
-    return {"cycles": closes, "answered": len(lat), "unanswered": closes - len(lat),
+    k = max(1, len(ms) // 10)
+    trend = [round(pct(ms[i:i + k], 50), 3) for i in range(0, len(ms), k)]
+    return {"p50_ms_by_tenth": trend, "cycles": closes, "answered": len(lat), "unanswered": closes - len(lat),
             "p50_ms": pct(ms, 50), "p90_ms": pct(ms, 90), "p99_ms": pct(ms, 99), "p999_ms": pct(ms, 99.9),
             "max_ms": max(ms) if ms else float("nan"), "mean_ms": statistics.fmean(ms) if ms else float("nan"),
             "over_1ms": sum(x > 1.0 for x in ms), "over_10ms": sum(x > 10.0 for x in ms)}
@@ -849,7 +864,7 @@ def run_live(env: Env, stream: Stream, duration: float, filters: list[str]) -> d
         "process_cpu_us_per_relevant": w["proc_stat_cpu_s"] / max(w["relevant"], 1) * 1e6,
         "threads_cpu_s": w["threads_cpu_s"], "loop_cpu_s": w["loop_cpu_s"], "rx_cpu_s": w["rx_cpu_s"],
         "window_relevant": w["relevant"], "window_s": w["wall_s"],
-        "cpu_load_pct": w["threads_cpu_s"] / w["wall_s"] * 100,
+        "cpu_load_pct": w["threads_cpu_s"] / w["wall_s"] * 100, "cpu_trend": r.get("trend"),
     }
     if peer:
         peer["railcal_cpu_us_per_relevant"] = peer["railcal_proc_cpu_s"] / max(w["relevant"], 1) * 1e6
