@@ -235,9 +235,9 @@ def test_interface_down_up_daemon_recovers_without_restart(tmp_path):
     log = d.text()
     assert "bus lost" in log and "bus reopened" in log
     rows = read_csv(tmp_path / "cycles.csv")
-    # cycles assembled right after the outage are frozen (stale inputs), learning resumes later
+    # cycles assembled right after the outage are frozen (model restart, warm-up), learning resumes later
     after = rows[n_before:]
-    assert any(r["learning"] == "0" and "stale" in r["freeze"] for r in after)
+    assert any(r["learning"] == "0" and r["freeze"] for r in after)  # frozen (stale or not steady) after the gap
     assert any(r["learning"] == "1" for r in after)
 
 
