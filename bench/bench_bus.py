@@ -1036,6 +1036,11 @@ def report(res: dict) -> str:
                  f"{'PASS' if lv['relevant_lost'] == 0 and lv['e2e_lost'] == 0 and lv['kernel_drops'] == 0 and lv['e2e_sequence_errors'] == 0 else 'FAIL'} (target 0)")
         L.append(f"   daemon CPU {lv['cpu_us_per_relevant']:.1f} us per relevant frame "
                  f"({lv['cpu_load_pct']:.1f} % of one core), rejected {lv['rejected']} {lv['rejected_by_reason'] or ''}")
+        tr = lv.get("cpu_trend") or []
+        if tr:
+            loads = [t["cpu_load_pct"] for t in tr]
+            L.append(f"   daemon load per 500 cycles: min {min(loads):.0f} %, max {max(loads):.0f} % "
+                     f"(a spread means the host took CPU from the run)")
         la = lv["latency"]
         tgt = TARGETS["vm_latency_p99_ms"] if m["interface"] == "socketcan" else TARGETS["host_latency_p99_ms"]
         L.append("")
@@ -1060,6 +1065,9 @@ def report(res: dict) -> str:
             L.append(f"   live run: railcal {pe['railcal_cpu_us_per_relevant']:.1f} us/frame (/proc utime+stime), "
                      f"candump {pe['cpu_us_per_frame']:.1f} us/frame over {pe['frames']} frames -> CPU ratio "
                      f"{pe['cpu_ratio']:.2f}x  ({'PASS' if pe['cpu_ratio'] <= TARGETS['vm_cpu_ratio'] else 'FAIL'}, target <= 5x)")
+            L.append(f"   frames/s received in that run: railcal {lv['relevant_received'] / lv['played_s']:.0f}, "
+                     f"candump {pe['frames'] / lv['played_s']:.0f} -> ratio "
+                     f"{lv['relevant_received'] / max(pe['frames'], 1):.3f}")
         if cd and cap:
             q = cap[0]
             L.append(f"   backlog drain: railcal {q['relevant_per_s']:.0f} frames/s, {q['process_cpu_us_per_relevant']:.1f} us/frame; "

@@ -311,7 +311,12 @@ class BusEdge:
 
     # -- reader thread -------------------------------------------------------------------------------
     def start_reader(self, out: "queue.SimpleQueue") -> None:
-        """Read continuously into ``out`` (frames, plus BUS_LOST/BUS_BACK markers)."""
+        """Read continuously into ``out`` (frames, plus BUS_LOST/BUS_BACK markers, plus ``None``
+        after every RX_WAIT_S without a frame).
+
+        The ``None`` idle tick bounds every wait of a consumer in ``out.get(timeout=...)``: on
+        CPython 3.11 that call can block forever after a signal handler overran its deadline (see
+        :meth:`railcal.daemon.service.Daemon.stop`). Consumers treat ``None`` as "nothing received"."""
         self._thread = threading.Thread(target=self._reader, args=(out,), name="railcal-rx", daemon=True)
         self._thread.start()
 
@@ -320,9 +325,7 @@ class BusEdge:
         sock = self._sock
         if sock is None or not self._blocking_rx:
             while not self._stop.is_set():
-                msg = self.recv(RX_WAIT_S)
-                if msg is not None:
-                    out.put(msg)
+                out.put(self.recv(RX_WAIT_S))  # None after an idle RX_WAIT_S: see start_reader()
             return
         # socketcan: one blocking recvmsg per frame (SO_RCVTIMEO bounds the wait); the common case
         # (classic data frame) is inlined, everything else goes through _frame().
@@ -337,6 +340,7 @@ class BusEdge:
             except (BlockingIOError, InterruptedError):  # SO_RCVTIMEO expired
                 if stopped():
                     return
+                put(None)  # idle tick, see start_reader()
                 continue
             except OSError as exc:
                 raise BusError(f"receive failed: {exc}") from exc

@@ -109,7 +109,16 @@ class Daemon:
 
     # -- main loop ---------------------------------------------------------------------------------
     def stop(self) -> None:
+        """Ask the main loop to finish; safe to call from a signal handler.
+
+        Besides the event, a ``None`` goes into the receive queue: on CPython 3.11,
+        ``SimpleQueue.get(timeout=...)`` waits *forever* when a signal handler runs past the
+        deadline of the wait it interrupted (after EINTR the remaining time is negative and is
+        taken as "block"), so a SIGTERM arriving while the bus is quiet or in reopen backoff left
+        the daemon hanging. The handler runs before ``get`` re-checks the queue, so the item
+        wakes it at once. ``SimpleQueue.put`` is reentrant (documented), so this is signal-safe."""
         self.stop_event.set()
+        self.q.put(None)
 
     def run(self, max_cycles: int | None = None, max_seconds: float | None = None) -> int:
         """Run until :meth:`stop` (SIGTERM), ``max_cycles`` cycles or ``max_seconds``; returns 0."""

@@ -32,9 +32,7 @@ def test_lambda_message_stops_then_resumes(tmp_path):
               "--json", str(tmp_path / "ecu.json"), "--csv", str(tmp_path / "ecu.csv")], tmp_path / "ecu-muted.log")
     assert e.p.wait(400) == 0, tail(e)
     rc = d.stop()
-    # KNOWN OPEN BUG: in the VM the daemon sometimes does not finish its stop after SIGTERM; the
-    # 20 s stop watchdog of `railcal run` then dumps its stacks and exits 1 (bounded, not clean)
-    assert rc in (0, 1), (rc, tail(d))
+    assert rc == 0, (rc, tail(d))  # a clean stop (tests/integration/test_stop_signal.py has the why)
     assert "bus open" in d.text()
     rows = read_csv(tmp_path / "cycles.csv")
     by_counter = {int(r["counter"]): r for r in rows if r["counter"]}

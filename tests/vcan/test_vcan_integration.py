@@ -230,8 +230,7 @@ def test_interface_down_up_daemon_recovers_without_restart(tmp_path):
     assert wait_for(lambda: _learning_rows(tmp_path, after=n_before + 5) > 5, 120), d.text()
     e.stop(signal.SIGINT)
     assert d.p.poll() is None  # never restarted
-    # KNOWN OPEN BUG (see test_vcan_faults): the stop after SIGTERM may need the 20 s stop watchdog
-    assert d.stop() in (0, 1), tail(d)
+    assert d.stop() == 0, tail(d)  # clean stop, not the 20 s watchdog
     log = d.text()
     assert "bus lost" in log and "bus reopened" in log
     rows = read_csv(tmp_path / "cycles.csv")
