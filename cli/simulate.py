@@ -60,6 +60,8 @@ def command(
                                                       help="implausible-correction diagnostic on/off")] = None,
     overrun: Annotated[Optional[bool], typer.Option("--overrun-adaptation/--no-overrun-adaptation",
                                                    help="O2 sensor offset learning in fuel cut-off on/off")] = None,
+    ensemble: Annotated[Optional[int], typer.Option(min=0, help="noise seeds averaged for the ensemble figures "
+                                                              "(0 = off; default 20 with noise, off without)")] = None,
     json_out: Annotated[Optional[Path], typer.Option("--json", help="write the summary as JSON ('-' = stdout)")] = None,
     csv_out: Annotated[Optional[Path], typer.Option("--csv", help="write one row per engine cycle")] = None,
     plot: Annotated[Optional[Path], typer.Option(help="write the paper's figures as PNG")] = None,
@@ -69,7 +71,7 @@ def command(
     scn = apply_overrides(load_scenario(scenario), gains, lead, o2_noise, diagnostic, overrun)
     g = parse_gains(gains)
     g = None if g == "auto" else g
-    result, summary = summarise(scn, cycles, g)
+    result, summary = summarise(scn, cycles, g, ensemble)
     trace = result.trace
     if csv_out:
         trace.write_csv(csv_out)
@@ -77,6 +79,9 @@ def command(
         from railcal.sim.plot import plot_trace
 
         plot_trace(trace, plot, title=f"railcal simulate: {scn.name}", activation=scn.calibrator.activation_cycle)
+    def cyc(v):
+        return "never" if v is None or v < 0 else str(v)
+
     if not quiet and str(json_out) != "-":
         rows = fuel_rows(summary) + [
             ("gains L, K (lead)", f"{summary['gains'][0]:g}, {summary['gains'][1]:g} ({summary['lead']})"),
@@ -87,6 +92,12 @@ def command(
             nf = summary["noise_free"]
             rows.append(("noise-free twin: cycles to 1 % / 0.5 %", f"{nf['cycles_to_1pct']} / {nf['cycles_to_0_5pct']}"))
             rows.append(("fuel RMS after (with noise)", f"{summary['fuel_rms_mg_after']:.3f} mg"))
+        if "ensemble" in summary:
+            en = summary["ensemble"]
+            rows.append((f"ensemble of {en['runs']} noise seeds: cycles to 1 % / 0.5 %",
+                         f"{cyc(en['cycles_to_1pct'])} / {cyc(en['cycles_to_0_5pct'])}"))
+            rows.append(("ensemble fuel RMS after, mean / max", f"{en['fuel_rms_mg_after_mean']:.3f} / "
+                                                                f"{en['fuel_rms_mg_after_max']:.3f} mg"))
         if "sensor_offsets" in summary:
             o = summary["sensor_offsets"]
             rows.append(("O2 offsets learned in overrun", ", ".join(f"{k} {v:+.4f}" for k, v in o.items()) or "none"))

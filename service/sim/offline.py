@@ -23,9 +23,10 @@ from railcal.numerics.tuning import GainDesign, design_gains
 from railcal.numerics.o2model import O2Model, coefficients, gas_masses
 from railcal.numerics.plant import EnginePlant, SensorModel
 from railcal.scenario import Scenario
-from railcal.sim.metrics import fuel_summary
+from railcal.sim.metrics import ensemble_figures, fuel_summary
 
 MG = 1e-6  # kg per mg
+ENSEMBLE_RUNS = 20  # noise seeds of the ensemble figures (summarise's default with noise)
 
 
 @dataclass
@@ -151,12 +152,14 @@ def simulate(scn: Scenario, cycles: int | None = None, gains: tuple[float, float
 
 
 def simulate_full(scn: Scenario, cycles: int | None = None, gains: tuple[float, float] | None = None,
-                  lead: int | None = None) -> SimResult:
+                  lead: int | None = None, designs: dict[int, GainDesign] | None = None) -> SimResult:
     """Run the closed loop for ``cycles`` engine cycles (default: the scenario's).
 
     :param gains: (L, K) overriding the scenario's; the scenario's ``gains = "auto"`` designs them
         per cell from criterion (54) and the noise budget.
     :param lead: overrides the scenario's lead.
+    :param designs: auto-gain designs per cell to reuse instead of designing them again (from a run
+        of the same scenario and lead; the design does not depend on the noise seed).
     """
     n = cycles or scn.cycles
     sch = expand_schedule(scn, n)
@@ -206,14 +209,15 @@ def simulate_full(scn: Scenario, cycles: int | None = None, gains: tuple[float, 
 
     eilcs: dict[int, Eilc] = {}
     gains_by_cell: dict[int, tuple[float, float]] = {}
-    designs: dict[int, GainDesign] = {}
+    reuse = designs or {}
+    designs = {}
 
     def cell_eilc(cell: int, point: int) -> Eilc:
         e = eilcs.get(cell)
         if e is None:
             g = gains
             if g is None and cal.gains == "auto":
-                d = design_for_point(scn, point)
+                d = reuse.get(cell) or design_for_point(scn, point)
                 designs[cell] = d
                 g = (d.learning_gain, d.compensation_gain)
             e = eilcs[cell] = Eilc(cal.eilc_settings(g, a_delay))
@@ -334,10 +338,14 @@ def _auto_gains(scn: Scenario, point: int) -> tuple[float, float]:
     return d.learning_gain, d.compensation_gain
 
 
+def has_noise(scn: Scenario) -> bool:
+    """Whether any white-noise source (lambda sensor, measured signals) is on."""
+    return scn.lambda_sensor.noise_sigma > 0 or any(f.noise_sigma > 0 for f in scn.measurement.values())
+
+
 def without_noise(scn: Scenario) -> Scenario | None:
     """The scenario with every white-noise source removed (biases kept), or None if it has none."""
-    noisy = scn.lambda_sensor.noise_sigma > 0 or any(f.noise_sigma > 0 for f in scn.measurement.values())
-    if not noisy:
+    if not has_noise(scn):
         return None
     return scn.model_copy(update={
         "lambda_sensor": scn.lambda_sensor.model_copy(update={"noise_sigma": 0.0}),
@@ -345,12 +353,40 @@ def without_noise(scn: Scenario) -> Scenario | None:
     })
 
 
-def summarise(scn: Scenario, cycles: int | None = None, gains: tuple[float, float] | None = None) -> tuple[SimResult, dict]:
-    """Simulate and summarise; with noise, also the noise-free twin's convergence (same gains).
+def ensemble_summary(scn: Scenario, cycles: int | None = None, gains: tuple[float, float] | None = None,
+                     runs: int = ENSEMBLE_RUNS, first: SimResult | None = None) -> dict:
+    """The ensemble figures (:func:`railcal.sim.metrics.ensemble_figures`) over ``runs`` noise seeds.
+
+    Run ``i`` is the scenario with ``seed = scn.seed + i`` -- the seed of the one generator every
+    noise source of :func:`simulate_full` draws from (lambda sensor, measured signals) -- and the
+    same gains (``gains`` or the scenario's, auto gains designed per cell as in the single run).
+    ``first``, if given, is the run with the scenario's own seed (``i = 0``) and is not repeated;
+    its auto-gain designs are reused by the other runs.
+    """
+    if runs < 1:
+        raise ValueError("ensemble runs must be >= 1")
+    if first is None:
+        first = simulate_full(scn, cycles, gains)
+    traces = [first.trace]
+    for i in range(1, runs):
+        run = simulate_full(scn.model_copy(update={"seed": scn.seed + i}), cycles, gains, designs=first.designs)
+        traces.append(run.trace)
+    return ensemble_figures(traces[0].desired_mg, np.vstack([t.actual_mg for t in traces]),
+                            scn.calibrator.activation_cycle)
+
+
+def summarise(scn: Scenario, cycles: int | None = None, gains: tuple[float, float] | None = None,
+              ensemble: int | None = None) -> tuple[SimResult, dict]:
+    """Simulate and summarise; with noise, also the noise-free twin and the noise ensemble.
 
     With sensor noise of the size of the 1 % band, "stays within 1 %" is a statement about the
-    noise, not the learning; the twin run separates the two: its ``cycles_to_1pct`` is the
-    convergence, the noisy run's ``fuel_rms_mg_after`` the spread.
+    noise, not the learning. Two figures separate the two: the noise-free twin (same gains, noise
+    off) and the ``ensemble``: ``ensemble`` runs with different noise seeds, the bands judged on
+    their per-cycle mean fuel (the expected response, noise present), the spread per run.
+
+    :param ensemble: noise seeds of the ensemble; None = :data:`ENSEMBLE_RUNS` if the scenario has
+        noise, else none; 0 = off. Asked for explicitly, it is computed without noise as well
+        (then every run is the same).
     """
     result = simulate_full(scn, cycles, gains)
     s = run_summary(scn, result, gains)
@@ -360,6 +396,9 @@ def summarise(scn: Scenario, cycles: int | None = None, gains: tuple[float, floa
         t = run_summary(twin, simulate_full(twin, cycles, g), g)
         s["noise_free"] = {k: t[k] for k in ("fuel_mg_after", "fuel_error_pct_after", "cycles_to_1pct",
                                              "cycles_to_0_5pct")}
+    runs = (ENSEMBLE_RUNS if has_noise(scn) else 0) if ensemble is None else ensemble
+    if runs > 0:
+        s["ensemble"] = ensemble_summary(scn, cycles, gains, runs, first=result)
     return result, s
 
 

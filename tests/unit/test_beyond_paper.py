@@ -8,18 +8,77 @@ import pytest
 from railcal.cli.simulate import apply_overrides
 from railcal.numerics.adaptation import CorrectionDiagnostic, OverrunAdapter
 from railcal.scenario import load_scenario
-from railcal.sim.offline import design_for_point, simulate_full, summarise
+from railcal.sim.metrics import ensemble_figures
+from railcal.sim.offline import design_for_point, ensemble_summary, run_summary, simulate_full, summarise
 
 
-def test_auto_gains_case1_fast_and_within_noise_budget():
+@pytest.fixture(scope="module")
+def case1_auto_noisy():
     scn = apply_overrides(load_scenario("paper-case1"), "auto", None, 0.001)
     result, s = summarise(scn)
+    return scn, result, s
+
+
+def test_auto_gains_case1_fast_and_within_noise_budget(case1_auto_noisy):
+    scn, result, s = case1_auto_noisy
     assert s["criterion_holds"] and s["criterion_margin"] > 0.02
     assert s["noise_free"]["cycles_to_1pct"] != -1 and s["noise_free"]["cycles_to_1pct"] <= 80
     assert s["fuel_rms_mg_after"] <= 0.25
     assert abs(s["fuel_error_pct_after"]) < 0.2
     d = s["auto_gains"]["0"]
     assert d["expected_fuel_rms_mg"] <= 0.25 and d["margin"] > 0
+
+
+def test_ensemble_case1_auto_gains_converges_with_noise_present(case1_auto_noisy):
+    """Issue 7: within 1 % in <= 80 cycles, fuel RMS <= 0.25 mg, judged on the noise ensemble."""
+    scn, result, s = case1_auto_noisy
+    en = s["ensemble"]
+    assert en["runs"] == 20
+    assert en["cycles_to_1pct"] != -1 and en["cycles_to_1pct"] <= 80
+    assert en["fuel_rms_mg_after_mean"] <= 0.25
+    assert en["fuel_rms_mg_after_max"] > en["fuel_rms_mg_after_mean"]  # the seeds differ
+    assert s["cycles_to_1pct"] == -1  # the single noisy realisation alone does not show it
+
+
+def test_ensemble_varies_the_noise_seed_only(case1_auto_noisy):
+    scn, result, _ = case1_auto_noisy
+    other = simulate_full(scn.model_copy(update={"seed": scn.seed + 1}), designs=result.designs)
+    assert other.gains_by_cell == result.gains_by_cell
+    assert not np.array_equal(other.trace.actual_mg, result.trace.actual_mg)
+    # a larger ensemble approaches the noise-free twin's convergence
+    big = ensemble_summary(scn, runs=100, first=result)
+    assert big["cycles_to_1pct"] != -1 and big["cycles_to_1pct"] <= 80
+    assert abs(big["cycles_to_1pct"] - summarise(scn, ensemble=0)[1]["noise_free"]["cycles_to_1pct"]) <= 10
+
+
+def test_ensemble_absent_without_noise_and_off_with_zero():
+    scn = apply_overrides(load_scenario("paper-case1"), None, None, None)
+    _, s = summarise(scn)
+    assert "ensemble" not in s and "noise_free" not in s
+    noisy = apply_overrides(load_scenario("paper-case1"), None, None, 0.001)
+    _, s = summarise(noisy, ensemble=0)
+    assert "ensemble" not in s and "noise_free" in s
+
+
+def test_ensemble_of_a_deterministic_case_equals_the_single_run():
+    scn = load_scenario("paper-case1")
+    single = run_summary(scn, simulate_full(scn))
+    en = ensemble_summary(scn, runs=4)
+    assert en["runs"] == 4
+    assert en["cycles_to_1pct"] == single["cycles_to_1pct"] != -1
+    assert en["cycles_to_0_5pct"] == single["cycles_to_0_5pct"]
+    assert en["fuel_rms_mg_after_mean"] == pytest.approx(single["fuel_rms_mg_after"], rel=1e-12)
+    assert en["fuel_rms_mg_after_max"] == pytest.approx(single["fuel_rms_mg_after"], rel=1e-12)
+
+
+def test_ensemble_figures_average_the_runs_before_the_band():
+    n, k_on = 600, 10
+    desired = np.full(n, 20.0)
+    wobble = np.where(np.arange(n) % 2, 0.5, -0.5)  # +/- 2.5 %: each run outside 1 % everywhere
+    runs = np.vstack([desired + wobble, desired - wobble])
+    en = ensemble_figures(desired, runs, k_on)
+    assert en["cycles_to_1pct"] == 0 and en["cycles_to_0_5pct"] == 0
+    assert en["fuel_rms_mg_after_mean"] == pytest.approx(0.5) and en["fuel_rms_mg_after_max"] == pytest.approx(0.5)
 
 
 def test_auto_gains_refuse_an_impossible_budget():
