@@ -61,7 +61,7 @@ def command(
     overrun: Annotated[Optional[bool], typer.Option("--overrun-adaptation/--no-overrun-adaptation",
                                                    help="O2 sensor offset learning in fuel cut-off on/off")] = None,
     ensemble: Annotated[Optional[int], typer.Option(min=0, help="noise seeds averaged for the ensemble figures "
-                                                              "(0 = off; default 20 with noise, off without)")] = None,
+                                                              "(0 = off; default 100 with noise, off without)")] = None,
     json_out: Annotated[Optional[Path], typer.Option("--json", help="write the summary as JSON ('-' = stdout)")] = None,
     csv_out: Annotated[Optional[Path], typer.Option("--csv", help="write one row per engine cycle")] = None,
     plot: Annotated[Optional[Path], typer.Option(help="write the paper's figures as PNG")] = None,

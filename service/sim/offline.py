@@ -26,7 +26,7 @@ from railcal.scenario import Scenario
 from railcal.sim.metrics import ensemble_figures, fuel_summary
 
 MG = 1e-6  # kg per mg
-ENSEMBLE_RUNS = 20  # noise seeds of the ensemble figures (summarise's default with noise)
+ENSEMBLE_RUNS = 100  # noise seeds of the ensemble figures (summarise's default with noise); 20 leave 0.05 mg RMS of noise in the mean
 
 
 @dataclass

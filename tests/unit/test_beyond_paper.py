@@ -33,7 +33,7 @@ def test_ensemble_case1_auto_gains_converges_with_noise_present(case1_auto_noisy
     """Issue 7: within 1 % in <= 80 cycles, fuel RMS <= 0.25 mg, judged on the noise ensemble."""
     scn, result, s = case1_auto_noisy
     en = s["ensemble"]
-    assert en["runs"] == 20
+    assert en["runs"] == 100
     assert en["cycles_to_1pct"] != -1 and en["cycles_to_1pct"] <= 80
     assert en["fuel_rms_mg_after_mean"] <= 0.25
     assert en["fuel_rms_mg_after_max"] > en["fuel_rms_mg_after_mean"]  # the seeds differ
