@@ -5,8 +5,9 @@ with a state directory that survives the kills; learning starts after 5 cycles a
 saved every iteration (10 cycles = 50 ms at 20x), so the kills land during or between writes.
 Every restart must find a valid state, continue its sequence and restore its theta.
 
-(On the vcan VM a Python process needs 15-20 s to start under emulation, so 50 restarts are done
-here on the host; the state path is the same code.)
+The same 50 kills run inside the vcan VM on SocketCAN (tests/vcan/test_vcan_state.py, daemons
+forked from a zygote because a Python start costs 15-20 s under emulation); this host variant
+kills full `railcal demo` processes.
 """
 
 from __future__ import annotations

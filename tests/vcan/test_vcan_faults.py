@@ -11,6 +11,7 @@ import re
 import shutil
 import signal
 import subprocess
+import time
 
 import pytest
 
@@ -63,10 +64,13 @@ def test_unrelated_flood_at_full_rate_loses_no_relevant_frame(tmp_path):
     uid_line = next(l for l in status.splitlines() if l.startswith("Uid:"))
     assert uid_line.split()[1] != "0", uid_line
     assert next(l for l in status.splitlines() if l.startswith("CapEff:")).split()[1] == "0000000000000000"
-    # Unrelated traffic at 2,000 frames/s with random 29-bit IDs: under software emulation every
-    # frame costs the guest kernel far more than on hardware, so the full 8,000 frames/s of a
-    # 1 Mbit/s bus is measured by bench/bench_bus.py (loss), not in this functional test.
-    flood = subprocess.Popen(["cangen", "vcan0", "-g", "0.5", "-e", "-I", "r", "-L", "8", "-D", "r", "-i"],
+    # Unrelated traffic at the full rate of a 1 Mbit/s bus with random 29-bit IDs: bursts of 24
+    # frames every 2 ms, 8,100 frames/s measured here (under emulation a 2 ms sleep lasts ~2.9 ms;
+    # one sleep per frame, -g 0.125, caps cangen near 1,500 frames/s). The rate really reached is
+    # measured from vcan0's counters and printed.
+    stats = Path("/sys/class/net/vcan0/statistics/tx_packets")
+    n0, t0 = int(stats.read_text()), time.monotonic()
+    flood = subprocess.Popen(["cangen", "vcan0", "-g", "2", "-c", "24", "-e", "-I", "r", "-L", "8", "-D", "r", "-i"],
                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         e = ecu_sim(tmp_path, 260)
@@ -74,13 +78,18 @@ def test_unrelated_flood_at_full_rate_loses_no_relevant_frame(tmp_path):
     finally:
         flood.send_signal(signal.SIGINT)
         flood.wait(10)
+    n1, t1 = int(stats.read_text()), time.monotonic()
+    summary = json.loads((tmp_path / "ecu.json").read_text())
+    own = summary.get("frames_tx", 0)
+    rate = (n1 - n0 - own) / (t1 - t0)
+    print(f"flood: {n1 - n0} frames on vcan0 in {t1 - t0:.1f} s, unrelated {rate:.0f} frames/s", flush=True)
+    assert rate > 2000, rate  # the flood was real (8,100 frames/s on an idle host)
     assert d.stop() == 0, tail(d)
     assert list((shared / "state").glob("state-*.json"))  # nobody could write its state
     f = stopped_fields(d.text())
     assert int(f["kernel_drops"]) == 0, f
     assert int(f["e2e_lost"]) == 0, f
     assert int(f["missed_cycles"]) == 0, f
-    summary = json.loads((tmp_path / "ecu.json").read_text())
     assert summary["fallbacks"] == 0 and summary["theta_rejected"] == 0
     assert int(f["learning_cycles"]) > 50, f  # it learned through the flood
     assert summary["theta_final"] > 1.02, summary
