@@ -398,8 +398,7 @@ def worker(spec_path: str) -> int:
     # what exists now (imports, streams); the daemon's objects, created below, stay collectable.
     gc.collect()
     gc.freeze()
-    cls = single_thread_daemon() if spec.get("variant") == "single-thread" else Daemon
-    daemon = cls(cfg, bus_factory=factory, on_cycle=on_cycle)
+    daemon = Daemon(cfg, bus_factory=factory, on_cycle=on_cycle)
     holder["daemon"] = daemon
 
     prof_dir = spec.get("profile")
@@ -477,49 +476,6 @@ def worker(spec_path: str) -> int:
         pickle.dump(result, f, protocol=pickle.HIGHEST_PROTOCOL)
     print("DONE", flush=True)
     return 0
-
-
-def single_thread_daemon():
-    """``--variant single-thread`` (an experiment, not the shipped daemon): ``Daemon.run`` with the
-    loop thread reading the socket itself (blocking recvmsg, 10 ms SO_RCVTIMEO for the periodic
-    work) instead of a reader thread and a queue: one wake-up per frame, as candump. Socketcan only."""
-    import struct
-
-    from railcal.daemon.service import Daemon
-
-    class SingleThreadDaemon(Daemon):
-        def run(self, max_cycles: int | None = None, max_seconds: float | None = None) -> int:
-            self._open_with_retry()
-            sock = self.edge._sock
-            if self.stop_event.is_set() or sock is None:
-                return 0
-            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVTIMEO, struct.pack("@ll", 0, 10_000))
-            status_period = self.cfg.output.status_period_ms / 1000.0
-            self._next_theta = next_status = time.monotonic()
-            recvmsg, frame, stats = sock.recvmsg, self.edge._frame, self.edge.stats
-            anc = socket.CMSG_SPACE(16) + socket.CMSG_SPACE(4)
-            try:
-                while not self.stop_event.is_set():
-                    try:
-                        item = frame(*recvmsg(72, anc))
-                        stats.rx += 1
-                    except BlockingIOError:
-                        item = None
-                    if item is not None:
-                        self._frame(item)
-                    now_m = time.monotonic()
-                    if now_m >= self._next_theta:
-                        self._send_theta()
-                    if now_m >= next_status:
-                        self._send_status()
-                        next_status = now_m + status_period
-                        self.notifier.status(self.status_text())
-                    self.notifier.watchdog(now_m)
-            finally:
-                self.shutdown()
-            return 0
-
-    return SingleThreadDaemon
 
 
 def _processed(daemon) -> int:  # noqa: ANN001
@@ -620,7 +576,6 @@ class Env:
 
     def start_worker(self, name: str, spec: dict) -> tuple[subprocess.Popen, Path]:
         spec = dict(spec, interface=self.interface, channel=self.channel, pin=self.a.pin, profile=self.a.profile,
-                    variant=self.a.variant,
                     state_dir=str(self.tmp / f"state-{name}"), result=str(self.tmp / f"result-{name}.pkl"))
         sp = self.tmp / f"spec-{name}.json"
         sp.write_text(json.dumps(spec))
@@ -1116,9 +1071,6 @@ def main(argv: list[str] | None = None) -> int:
                     help="pin the daemon process (both its threads) to this CPU, as systemd CPUAffinity= would")
     ap.add_argument("--worker", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--profile", default=None, help=argparse.SUPPRESS)  # DIR: cProfile the daemon threads
-    ap.add_argument("--variant", choices=("daemon", "single-thread"), default="daemon",
-                    help="single-thread: an experiment (socketcan): the daemon loop reads the socket itself, "
-                         "no reader thread; what the shipped two-thread design costs")
     a = ap.parse_args(argv)
     if a.worker:
         return worker(a.worker)

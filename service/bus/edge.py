@@ -47,7 +47,10 @@ _TIMEVAL = struct.Struct("@ll")
 _TXFRAME = struct.Struct("=IBB1xB8s")  # python-can's build_can_frame() layout for a classic frame
 _SOL_SOCKET = socket.SOL_SOCKET
 RX_WAIT_S = 0.2
-"""longest a reader waits in one receive call before it looks at its stop flag"""
+"""longest a reader thread waits in one receive call before it looks at its stop flag"""
+INLINE_WAIT_S = 0.01
+"""SO_RCVTIMEO of the inline (single-thread) socketcan receive: the daemon's periodic work
+(theta every 100 ms, status, watchdog) runs at least this often on a quiet bus"""
 
 
 BUS_LOST = "bus-lost"
@@ -123,6 +126,7 @@ class BusEdge:
         self.stats = BusStats()
         self._ovfl_last = 0
         self._blocking_rx = False
+        self.rx_wait_s = RX_WAIT_S
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.up = threading.Event()
@@ -154,8 +158,8 @@ class BusEdge:
         blocking_rx = False
         if sock is not None and sock.gettimeout() is None:
             try:  # bounded blocking receive: the reader needs no select() per frame
-                sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVTIMEO,
-                                _TIMEVAL.pack(int(RX_WAIT_S), int(RX_WAIT_S % 1 * 1e6)))
+                w = self.rx_wait_s
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVTIMEO, _TIMEVAL.pack(int(w), int(w % 1 * 1e6)))
                 blocking_rx = True
             except OSError:
                 pass
@@ -309,6 +313,62 @@ class BusEdge:
         if sent != _TXFRAME.size:
             raise can.CanOperationError("Transmit buffer full")
 
+    # -- inline receive (socketcan, the daemon's own thread) ------------------------------------------
+    @property
+    def inline(self) -> bool:
+        """True when frames can be read in the caller's thread: a socketcan socket with a bounded
+        blocking receive (SO_RCVTIMEO). One thread and one ``recvmsg`` per frame, as candump: no
+        reader thread, no queue, no second wake-up per frame (which under emulation cost 15 %
+        of the daemon's CPU)."""
+        return self._sock is not None and self._blocking_rx
+
+    def recv_inline(self) -> can.Message | None:
+        """One frame, or None when ``rx_wait_s`` passed without one. :raises BusError: the bus went away."""
+        sock = self._sock
+        if sock is None:
+            raise BusError("bus is not open")
+        try:
+            cf, anc, _flags, _addr = sock.recvmsg(72, _ANC)
+        except (BlockingIOError, InterruptedError):  # SO_RCVTIMEO expired
+            return None
+        except OSError as exc:
+            raise BusError(f"receive failed: {exc}") from exc
+        self.stats.rx += 1
+        msg = self._frame(cf, anc)
+        if msg.is_error_frame:
+            self._error_frame(msg)
+        return msg
+
+    def lose(self, exc: Exception) -> None:
+        """The bus went away: count, log, close it (:meth:`reopen` brings it back)."""
+        self.stats.lost += 1
+        log.error("bus lost", extra={"error": str(exc)})
+        self._shutdown_bus()
+
+    def reopen(self, stop: threading.Event, idle: Callable[[], None] | None = None) -> bool:
+        """Reopen with bounded exponential backoff (``reopen_backoff_s``) until it works (True) or
+        ``stop`` is set (False); ``idle`` runs at least every 0.5 s meanwhile (watchdog)."""
+        lo, hi = self.cfg.reopen_backoff_s
+        delay = lo
+        while not stop.is_set():
+            end = time.monotonic() + delay
+            while not stop.is_set() and (left := end - time.monotonic()) > 0:
+                stop.wait(min(left, 0.5))
+                if idle is not None:
+                    idle()
+            if stop.is_set():
+                return False
+            try:
+                self.open()
+            except BusError as exc:
+                log.warning("bus reopen failed", extra={"error": str(exc), "retry_in_s": min(delay * 2, hi)})
+                delay = min(delay * 2, hi)
+                continue
+            self.stats.reopens += 1
+            log.info("bus reopened", extra={"after_s": round(delay, 3)})
+            return True
+        return False
+
     # -- reader thread -------------------------------------------------------------------------------
     def start_reader(self, out: "queue.SimpleQueue") -> None:
         """Read continuously into ``out`` (frames, plus BUS_LOST/BUS_BACK markers, plus ``None``
@@ -384,7 +444,6 @@ class BusEdge:
                 return
 
     def _reader(self, out: "queue.SimpleQueue") -> None:
-        lo, hi = self.cfg.reopen_backoff_s
         while not self._stop.is_set():
             try:
                 self._pump(out)
@@ -392,20 +451,7 @@ class BusEdge:
             except BusError as exc:
                 if self._stop.is_set():
                     return
-                self.stats.lost += 1
-                log.error("bus lost", extra={"error": str(exc)})
                 out.put(BUS_LOST)
-                self._shutdown_bus()
-                delay = lo
-                while not self._stop.is_set():
-                    self._stop.wait(delay)
-                    try:
-                        self.open()
-                        self.stats.reopens += 1
-                        log.info("bus reopened", extra={"after_s": round(delay, 3)})
-                        out.put(BUS_BACK)
-                        break
-                    except BusError as exc2:
-                        log.warning("bus reopen failed", extra={"error": str(exc2), "retry_in_s": min(delay * 2, hi)})
-                        delay = min(delay * 2, hi)
-                continue
+                self.lose(exc)
+                if self.reopen(self._stop, lambda: out.put(None)):  # idle ticks while it is gone
+                    out.put(BUS_BACK)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import random
 
 import can
 from cantools.database.can import Message
@@ -13,20 +14,117 @@ from railcal.config import OutputSection
 from railcal.errors import ConfigError
 
 
+class EncodeRangeError(ValueError):
+    """A value outside its signal's physical or raw range (what cantools' strict encode refuses)."""
+
+
+class FastPacker:
+    """Strict encoder of one plain (not multiplexed, integer-coded) message, 10-20x cheaper than
+    ``Message.encode(strict=True)``: per signal a range check on the physical value and on the raw
+    value, cantools' own scaled-to-raw conversion, and a shift into one little- and one big-endian
+    integer. Built only when it reproduces ``Message.encode(strict=True)`` bit for bit on a set of
+    test values (:meth:`build`), so a DBC feature it does not model falls back to cantools."""
+
+    def __init__(self, message: Message) -> None:
+        n = message.length
+        self.length = n
+        self.fields = []
+        for sig in message.signals:
+            tol = abs(sig.conversion.scale) * 1e-6  # cantools' own tolerance on the physical range
+            lo = sig.minimum - tol if sig.minimum is not None else -math.inf
+            hi = sig.maximum + tol if sig.maximum is not None else math.inf
+            raw_lo, raw_hi = (-(1 << (sig.length - 1)), (1 << (sig.length - 1)) - 1) if sig.is_signed \
+                else (0, (1 << sig.length) - 1)
+            if sig.byte_order == "little_endian":
+                shift, le = sig.start, True
+            else:  # Motorola: start is the MSB in cantools' sawtooth numbering
+                lsb_seq = 8 * (sig.start // 8) + (7 - sig.start % 8) + sig.length - 1
+                shift, le = 8 * n - 1 - lsb_seq, False
+            choices = frozenset(sig.conversion.choices or ())  # raw values of the value table: no range check
+            self.fields.append((sig.name, sig.conversion.numeric_scaled_to_raw, lo, hi, raw_lo, raw_hi,
+                                (1 << sig.length) - 1, shift, le, choices))
+
+    def pack(self, values: dict) -> bytes:
+        le = be = 0
+        for name, to_raw, lo, hi, raw_lo, raw_hi, mask, shift, is_le, choices in self.fields:
+            v = values[name]
+            if not lo <= v <= hi:  # NaN fails too
+                if not (choices and math.isfinite(v) and to_raw(v) in choices):
+                    raise EncodeRangeError(f"{name} = {v!r} is outside [{lo}, {hi}]")
+            raw = to_raw(v)
+            if not raw_lo <= raw <= raw_hi:
+                raise EncodeRangeError(f"{name} = {v!r} (raw {raw}) does not fit its {mask.bit_length()} bits")
+            if is_le:
+                le |= (raw & mask) << shift
+            else:
+                be |= (raw & mask) << shift
+        if not be:
+            return le.to_bytes(self.length, "little")
+        b = be.to_bytes(self.length, "big")
+        if not le:
+            return b
+        return bytes(x | y for x, y in zip(le.to_bytes(self.length, "little"), b))
+
+    @classmethod
+    def build(cls, message: Message) -> "FastPacker | None":
+        if message.is_multiplexed() or getattr(message, "is_container", False) or message.length > 64 \
+                or any(s.is_float or s.conversion.is_float for s in message.signals):
+            return None
+        try:
+            packer = cls(message)
+        except (AttributeError, TypeError, ValueError):
+            return None
+        rng = random.Random(0x3A1)
+        cases = []
+        for pick in ("min", "max", "zero") + ("random",) * 64:
+            vals = {}
+            for s in message.signals:
+                lo = s.minimum if s.minimum is not None else (s.offset if not s.is_signed else s.offset - s.scale)
+                hi = s.maximum if s.maximum is not None else s.offset + s.scale * ((1 << min(s.length, 16)) - 1)
+                if pick == "min":
+                    v = lo
+                elif pick == "max":
+                    v = hi
+                elif pick == "zero":
+                    v = min(max(0, lo), hi)
+                else:
+                    v = lo + (hi - lo) * rng.random()
+                    if s.scale == 1 and s.offset == 0:
+                        v = int(round(v))
+                vals[s.name] = v
+            cases.append(vals)
+        for vals in cases:
+            try:
+                ref = message.encode(vals, scaling=True, strict=True)
+            except Exception:  # noqa: BLE001 - a value cantools refuses: not a comparison point
+                continue
+            try:
+                if packer.pack(vals) != bytes(ref):
+                    return None
+            except EncodeRangeError:
+                return None
+        return packer
+
+
 class FrameEncoder:
-    """One output message: cantools strict encode, then E2E counter and CRC if the message has them."""
+    """One output message: strict encode (:class:`FastPacker`, or cantools where it does not
+    apply), then E2E counter and CRC if the message has them."""
 
     def __init__(self, message: Message, data_id: int | None = None) -> None:
         self.message = message
         layout = layout_from_message(message, data_id=data_id)
         self.protector = E2EProtector(layout) if layout else None
         self._defaults = {s.name: 0 for s in message.signals}
+        self.packer = FastPacker.build(message)
         self.sent = 0
 
     def encode(self, values: dict[str, float | int]) -> can.Message:
         data = dict(self._defaults)
         data.update(values)
-        payload = bytearray(self.message.encode(data, scaling=True, strict=True))
+        if self.packer is not None:
+            payload = bytearray(self.packer.pack(data))
+        else:
+            payload = bytearray(self.message.encode(data, scaling=True, strict=True))
         if self.protector is not None:
             payload = bytearray(self.protector.protect(payload))
         return can.Message(arbitration_id=self.message.frame_id, is_extended_id=self.message.is_extended_frame,

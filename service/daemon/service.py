@@ -9,6 +9,7 @@ boundaries and on shutdown.
 from __future__ import annotations
 
 import logging
+import math
 import queue
 import threading
 import time
@@ -18,7 +19,7 @@ from typing import Callable
 
 import can
 
-from railcal.bus.edge import BUS_BACK, BUS_LOST, BusEdge
+from railcal.bus.edge import BUS_BACK, BUS_LOST, INLINE_WAIT_S, BusEdge
 from railcal.codec.inputs import InputCodec
 from railcal.codec.outputs import OutputCodec
 from railcal.config import DaemonConfig
@@ -121,46 +122,80 @@ class Daemon:
         self.q.put(None)
 
     def run(self, max_cycles: int | None = None, max_seconds: float | None = None) -> int:
-        """Run until :meth:`stop` (SIGTERM), ``max_cycles`` cycles or ``max_seconds``; returns 0."""
+        """Run until :meth:`stop` (SIGTERM), ``max_cycles`` cycles or ``max_seconds``; returns 0.
+
+        On socketcan the frames are read in this thread (:meth:`_run_inline`); other interfaces
+        (python-can's recv) get a reader thread and a queue (:meth:`_run_queued`)."""
+        if self.cfg.bus.interface == "socketcan":
+            self.edge.rx_wait_s = INLINE_WAIT_S
         self._open_with_retry()
         if self.stop_event.is_set():
             return 0
-        self.edge.start_reader(self.q)
-        status_period = self.cfg.output.status_period_ms / 1000.0
+        self._status_period = self.cfg.output.status_period_ms / 1000.0
+        self._next_theta = self._next_status = time.monotonic()
         t_end = time.monotonic() + max_seconds if max_seconds else None
-        self._next_theta = next_status = time.monotonic()
         try:
-            while not self.stop_event.is_set():
-                now_m = time.monotonic()
-                if t_end is not None and now_m >= t_end:
-                    break
-                wait = max(0.0, min(self._next_theta, next_status) - now_m)
-                try:
-                    item = self.q.get(timeout=min(wait, 0.05))
-                except queue.Empty:
-                    item = None
-                if item is BUS_LOST:
-                    self._bus_lost()
-                elif item is BUS_BACK:
-                    self._bus_back()
-                elif item is not None:
-                    self._frame(item)
-                    if max_cycles is not None and self.stats.cycles >= max_cycles:
-                        break
-                sample = self.assembler.tick(time.time())
-                if sample is not None:
-                    self._cycle(sample)
-                now_m = time.monotonic()
-                if now_m >= self._next_theta:
-                    self._send_theta()
-                if now_m >= next_status:
-                    self._send_status()
-                    next_status = now_m + status_period
-                    self.notifier.status(self.status_text())
-                self.notifier.watchdog(now_m)
+            if self.edge.inline:
+                self._run_inline(max_cycles, t_end)
+            else:
+                self._run_queued(max_cycles, t_end)
         finally:
             self.shutdown()
         return 0
+
+    def _run_inline(self, max_cycles: int | None, t_end: float | None) -> None:
+        edge, stop = self.edge, self.stop_event
+        while not stop.is_set():
+            try:
+                item = edge.recv_inline()
+            except BusError as exc:
+                self._bus_lost()
+                edge.lose(exc)
+                if not edge.reopen(stop, lambda: self.notifier.watchdog(time.monotonic())):
+                    return
+                self._bus_back()
+                continue
+            if item is not None:
+                self._frame(item)
+                if max_cycles is not None and self.stats.cycles >= max_cycles:
+                    return
+            if self._periodic(t_end):
+                return
+
+    def _run_queued(self, max_cycles: int | None, t_end: float | None) -> None:
+        self.edge.start_reader(self.q)
+        while not self.stop_event.is_set():
+            wait = max(0.0, min(self._next_theta, self._next_status) - time.monotonic())
+            try:
+                item = self.q.get(timeout=min(wait, 0.05))
+            except queue.Empty:
+                item = None
+            if item is BUS_LOST:
+                self._bus_lost()
+            elif item is BUS_BACK:
+                self._bus_back()
+            elif item is not None:
+                self._frame(item)
+                if max_cycles is not None and self.stats.cycles >= max_cycles:
+                    return
+            if self._periodic(t_end):
+                return
+
+    def _periodic(self, t_end: float | None) -> bool:
+        """Work due by the clock (cycle close by time, theta and status periods, watchdog);
+        True when ``max_seconds`` is over."""
+        sample = self.assembler.tick(time.time())
+        if sample is not None:
+            self._cycle(sample)
+        now_m = time.monotonic()
+        if now_m >= self._next_theta:
+            self._send_theta()
+        if now_m >= self._next_status:
+            self._send_status()
+            self._next_status = now_m + self._status_period
+            self.notifier.status(self.status_text())
+        self.notifier.watchdog(now_m)
+        return t_end is not None and now_m >= t_end
 
     def _open_with_retry(self) -> None:
         lo, hi = self.cfg.bus.reopen_backoff_s
@@ -268,7 +303,7 @@ class Daemon:
         if self.bus_down or self.out.status is None:
             return
         r = self.last_result
-        err = 0.0 if r is None or r.error is None else max(min(r.error, 0.32767), -0.32768)
+        err = 0.0 if r is None or r.error is None or not math.isfinite(r.error) else max(min(r.error, 0.32767), -0.32768)
         frame = self.out.status_frame({
             "LearnState": LEARN_STATE[self.learn_state()],
             "FreezeReason": (r.freeze if r else 0) & 0xFF,
