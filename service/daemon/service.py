@@ -155,11 +155,7 @@ class Daemon:
                     return
                 self._bus_back()
                 continue
-            if item is not None:
-                self._frame(item)
-                if max_cycles is not None and self.stats.cycles >= max_cycles:
-                    return
-            if self._periodic(t_end):
+            if (item is not None and self._received(item, max_cycles)) or self._periodic(t_end):
                 return
 
     def _run_queued(self, max_cycles: int | None, t_end: float | None) -> None:
@@ -174,12 +170,15 @@ class Daemon:
                 self._bus_lost()
             elif item is BUS_BACK:
                 self._bus_back()
-            elif item is not None:
-                self._frame(item)
-                if max_cycles is not None and self.stats.cycles >= max_cycles:
-                    return
+            elif item is not None and self._received(item, max_cycles):
+                return
             if self._periodic(t_end):
                 return
+
+    def _received(self, item: can.Message, max_cycles: int | None) -> bool:
+        """One received frame through the codec and the cycle path; True once ``max_cycles`` is reached."""
+        self._frame(item)
+        return max_cycles is not None and self.stats.cycles >= max_cycles
 
     def _periodic(self, t_end: float | None) -> bool:
         """Work due by the clock (cycle close by time, theta and status periods, watchdog);
