@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import typer
 
-from railcal.cli import (check_config, criterion, demo, dump_dbc, ecu_sim, install_service, monitor, plot, record,
-                         replay, run, simulate, status, tune)
+from railcal.cli import (check_config, criterion, demo, dump_dbc, ecu_sim, identify_sensor, install_service, monitor,
+                         plot, record, replay, run, simulate, status, tune)
 
 app = typer.Typer(
     name="railcal",
@@ -18,6 +18,7 @@ app = typer.Typer(
 app.command("simulate")(simulate.command)
 app.command("criterion")(criterion.command)
 app.command("tune")(tune.command)
+app.command("identify-sensor")(identify_sensor.command)
 app.command("demo")(demo.command)
 app.command("run")(run.command)
 app.command("ecu-sim")(ecu_sim.command)

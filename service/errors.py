@@ -33,6 +33,10 @@ class SignalError(RailcalError, ValueError):
     """A bus signal is missing, undecodable or implausible."""
 
 
+class RecordingError(RailcalError, ValueError):
+    """A recording cannot support the analysis asked of it (too short, no excitation, bad columns)."""
+
+
 class BusError(RailcalError, OSError):
     """The CAN bus could not be opened or used."""
 
