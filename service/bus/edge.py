@@ -1,11 +1,13 @@
-"""The bus edge: open a python-can bus with kernel filters, read it continuously in its own
-thread, send with bounded retries, and reopen it with bounded backoff when it disappears.
+"""The bus edge: open a python-can bus with kernel filters, receive, send with bounded retries,
+and reopen it with bounded backoff when it disappears.
 
 On socketcan the receive path reads the raw socket python-can set up (``recvmsg`` with
 SO_TIMESTAMPNS and SO_RXQ_OVFL), so the kernel's drop counter is known and no frame is lost
-to a slow Python reader without it being counted. The reader thread's loop makes one system call
-per frame: a blocking ``recvmsg`` whose wait is bounded by SO_RCVTIMEO (no ``select`` first), and
-it builds an :class:`RxFrame` (a ``can.Message`` created without ``Message.__init__``) per frame.
+to a slow Python reader without it being counted. It makes one system call per frame: a
+blocking ``recvmsg`` whose wait is bounded by SO_RCVTIMEO (no ``select`` first), called in the
+daemon's own thread (:meth:`BusEdge.recv_inline`), and builds an :class:`RxFrame` (a
+``can.Message`` created without ``Message.__init__``) per frame. Other interfaces are read by
+python-can's ``recv`` in a reader thread that feeds a queue (:meth:`BusEdge.start_reader`).
 """
 
 from __future__ import annotations
@@ -382,66 +384,9 @@ class BusEdge:
 
     def _pump(self, out: "queue.SimpleQueue") -> None:
         """Move frames from the bus into ``out`` until stopped. :raises BusError: the bus went away."""
-        sock = self._sock
-        if sock is None or not self._blocking_rx:
-            while not self._stop.is_set():
-                out.put(self.recv(RX_WAIT_S))  # None after an idle RX_WAIT_S: see start_reader()
-            return
-        # socketcan: one blocking recvmsg per frame (SO_RCVTIMEO bounds the wait); the common case
-        # (classic data frame) is inlined, everything else goes through _frame().
-        recvmsg, put, stats, stopped = sock.recvmsg, out.put, self.stats, self._stop.is_set
-        unpack_frame, unpack_ts, channel, new = _FRAME.unpack, _TS.unpack_from, self.cfg.channel, _new_frame
-        anc_size, sol, ts_type, ovfl_type, frame_size = _ANC, _SOL_SOCKET, SO_TIMESTAMPNS, SO_RXQ_OVFL, _FRAME.size
-        unpack_u32 = _U32.unpack_from
-        rtr_err, eff, eff_mask = CAN_RTR_FLAG | CAN_ERR_FLAG, CAN_EFF_FLAG, CAN_EFF_MASK
-        while True:
-            try:
-                cf, anc, flags, addr = recvmsg(72, anc_size)
-            except (BlockingIOError, InterruptedError):  # SO_RCVTIMEO expired
-                if stopped():
-                    return
-                put(None)  # idle tick, see start_reader()
-                continue
-            except OSError as exc:
-                raise BusError(f"receive failed: {exc}") from exc
-            stats.rx += 1
-            if len(cf) == frame_size:
-                can_id, length, data = unpack_frame(cf)
-                if not can_id & rtr_err:
-                    ts = None
-                    for level, typ, cdata in anc:
-                        if level == sol:
-                            if typ == ts_type:
-                                sec, ns = unpack_ts(cdata)
-                                ts = sec + ns * 1e-9
-                            elif typ == ovfl_type:
-                                total = unpack_u32(cdata)[0]
-                                if total != self._ovfl_last:
-                                    stats.kernel_drops += (total - self._ovfl_last) & 0xFFFFFFFF
-                                    self._ovfl_last = total
-                    m = new(RxFrame)
-                    m.timestamp = ts if ts is not None else time.time()
-                    if can_id & eff:
-                        m.arbitration_id = can_id & eff_mask
-                        m.is_extended_id = True
-                    else:
-                        m.arbitration_id = can_id
-                        m.is_extended_id = False
-                    m.is_remote_frame = False
-                    m.is_error_frame = False
-                    m.dlc = length
-                    m.data = data if length == 8 else data[:length]
-                    m.channel = channel
-                    put(m)
-                    if stopped():
-                        return
-                    continue
-            msg = self._frame(cf, anc, flags, addr)
-            if msg.is_error_frame:
-                self._error_frame(msg)
-            put(msg)
-            if stopped():
-                return
+        recv = self.recv_inline if self.inline else (lambda: self.recv(RX_WAIT_S))
+        while not self._stop.is_set():
+            out.put(recv())  # None after an idle wait: see start_reader()
 
     def _reader(self, out: "queue.SimpleQueue") -> None:
         while not self._stop.is_set():
