@@ -62,7 +62,10 @@ def write_json(data: dict, target: str | Path | None) -> None:
     if str(target) == "-":
         sys.stdout.write(text + "\n")
     else:
-        Path(target).write_text(text + "\n")
+        try:
+            Path(target).write_text(text + "\n")
+        except OSError as exc:
+            fail(f"{target}: {exc.strerror or exc}")
 
 
 def summary_table(title: str, rows: list[tuple[str, str]]) -> Table:

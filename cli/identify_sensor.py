@@ -23,10 +23,12 @@ MIN_R2 = 0.9
 def read_cycles(path: Path) -> tuple[dict[str, np.ndarray], str]:
     """The columns of a per-cycle CSV as float arrays (empty cells = NaN) and which layout it is."""
     try:
-        with open(path, newline="") as f:
+        with open(path, newline="", encoding="utf-8") as f:
             rows = list(csv.reader(f))
     except OSError as exc:
         fail(f"{path}: {exc.strerror or exc}")
+    except (UnicodeDecodeError, csv.Error) as exc:
+        fail(f"{path}: not a CSV railcal wrote: {exc}")
     if len(rows) < 2:
         fail(f"{path}: no data rows")
     head = rows[0]

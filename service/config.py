@@ -80,7 +80,15 @@ class BusSection(Strict):
     receive_buffer_bytes: int = Field(4 * 1024 * 1024, ge=0, description="SO_RCVBUF request (socketcan)")
     kernel_filters: bool = True
     send_retries: int = Field(5, ge=0, le=100)
-    reopen_backoff_s: tuple[float, float] = (0.2, 5.0)
+    reopen_backoff_s: tuple[float, float] = Field((0.2, 5.0), description="[first, longest] wait between reopen attempts, s")
+
+    @field_validator("reopen_backoff_s")
+    @classmethod
+    def _backoff(cls, v: tuple[float, float]) -> tuple[float, float]:
+        lo, hi = v
+        if not (0.01 <= lo <= hi <= 600):
+            raise ValueError("must be [first, longest] with 0.01 <= first <= longest <= 600 s")
+        return v
 
 
 class OutputSection(Strict):

@@ -347,19 +347,25 @@ class BusEdge:
         log.error("bus lost", extra={"error": str(exc)})
         self._shutdown_bus()
 
-    def reopen(self, stop: threading.Event, idle: Callable[[], None] | None = None) -> bool:
-        """Reopen with bounded exponential backoff (``reopen_backoff_s``) until it works (True) or
-        ``stop`` is set (False); ``idle`` runs at least every 0.5 s meanwhile (watchdog)."""
+    def reopen(self, stop: threading.Event, idle: Callable[[], None] | None = None,
+               deadline: float | None = None) -> bool:
+        """Reopen with bounded exponential backoff (``reopen_backoff_s``) until it works (True), or
+        ``stop`` is set or the ``time.monotonic()`` ``deadline`` passes (False); ``idle`` runs at
+        least every 0.5 s and once per attempt meanwhile (watchdog)."""
         lo, hi = self.cfg.reopen_backoff_s
         delay = lo
         while not stop.is_set():
             end = time.monotonic() + delay
+            if deadline is not None:
+                end = min(end, deadline)
             while not stop.is_set() and (left := end - time.monotonic()) > 0:
                 stop.wait(min(left, 0.5))
                 if idle is not None:
                     idle()
-            if stop.is_set():
+            if stop.is_set() or (deadline is not None and time.monotonic() >= deadline):
                 return False
+            if idle is not None:
+                idle()
             try:
                 self.open()
             except BusError as exc:
@@ -396,7 +402,7 @@ class BusEdge:
             except BusError as exc:
                 if self._stop.is_set():
                     return
-                out.put(BUS_LOST)
                 self.lose(exc)
+                out.put(BUS_LOST)
                 if self.reopen(self._stop, lambda: out.put(None)):  # idle ticks while it is gone
                     out.put(BUS_BACK)

@@ -14,6 +14,10 @@ from railcal.config import OutputSection
 from railcal.errors import ConfigError
 
 
+STATUS_SIGNALS = ("LearnState", "FreezeReason", "FaultBits", "Iteration", "LastError")
+"""What the daemon writes into ``output.status_message`` (docs/bench-interface.md)."""
+
+
 class EncodeRangeError(ValueError):
     """A value outside its signal's physical or raw range (what cantools' strict encode refuses)."""
 
@@ -115,10 +119,14 @@ class FrameEncoder:
         layout = layout_from_message(message, data_id=data_id)
         self.protector = E2EProtector(layout) if layout else None
         self._defaults = {s.name: 0 for s in message.signals}
+        self._names = frozenset(self._defaults)
         self.packer = FastPacker.build(message)
         self.sent = 0
 
     def encode(self, values: dict[str, float | int]) -> can.Message:
+        if not self._names.issuperset(values):  # as cantools' strict encode: no unknown signal
+            raise EncodeRangeError(f"{self.message.name} has no signal "
+                                   f"{', '.join(sorted(set(values) - self._names))}")
         data = dict(self._defaults)
         data.update(values)
         if self.packer is not None:
@@ -155,6 +163,10 @@ class OutputCodec:
         self.status = None
         if cfg.status_message:
             smsg = dbcs.message(cfg.status_message)
+            missing = [n for n in STATUS_SIGNALS if n not in {s.name for s in smsg.signals}]
+            if missing:
+                raise ConfigError(f"output.status_message: {smsg.name} lacks the signals {', '.join(missing)} "
+                                  f"(railcal writes {', '.join(STATUS_SIGNALS)})")
             self.status = FrameEncoder(smsg, cfg.data_ids.get(smsg.name))
         self.bounds = theta_bounds
         self.refused = 0

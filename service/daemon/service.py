@@ -1,7 +1,8 @@
 """The calibration daemon: bus edge -> codec -> cycle assembler -> learner -> theta frames.
 
-One reader thread drains the bus into a queue; the loop thread decodes, assembles cycles, runs
-the learner and sends. Theta goes out once per engine cycle and at least every
+On socketcan one thread receives (one blocking ``recvmsg`` per frame), decodes, assembles cycles,
+runs the learner and sends; on other interfaces a reader thread drains python-can's ``recv``
+into a queue for that loop. Theta goes out once per engine cycle and at least every
 ``output.theta_period_ms``; status every ``output.status_period_ms``. State is saved on iteration
 boundaries and on shutdown.
 """
@@ -151,9 +152,13 @@ class Daemon:
             except BusError as exc:
                 self._bus_lost()
                 edge.lose(exc)
-                if not edge.reopen(stop, lambda: self.notifier.watchdog(time.monotonic())):
+                self.notifier.status(f"bus lost ({exc}); reopening")
+                if not edge.reopen(stop, lambda: self.notifier.watchdog(time.monotonic()), deadline=t_end):
                     return
                 self._bus_back()
+                if not edge.inline:  # the reopened socket has no bounded receive: a reader thread then
+                    self._run_queued(max_cycles, t_end)
+                    return
                 continue
             if (item is not None and self._received(item, max_cycles)) or self._periodic(t_end):
                 return

@@ -130,3 +130,40 @@ def test_ecu_sim_mute_silences_one_message_for_a_cycle_window():
     assert per_cycle == [1, 1, 1, 0, 0, 0, 1, 1]
     with pytest.raises(ValueError, match="unknown message"):
         EcuSimulator(load_scenario("paper-case1"), col, mute={"NOPE": (0, 1)})
+
+
+def _gone_edge(channel: str, backoff: tuple[float, float]) -> BusEdge:
+    """An edge whose bus never comes back (adapter unplugged): every open fails."""
+    cfg = BusSection(interface="virtual", channel=channel, reopen_backoff_s=backoff)
+
+    def factory(**_kw):
+        raise can.CanOperationError("No such device")
+    return BusEdge(cfg, None, factory=factory)
+
+
+def test_reopen_gives_up_at_the_deadline_and_feeds_the_watchdog():
+    import threading
+
+    e = _gone_edge(f"gone-{uuid.uuid4().hex[:6]}", (0.05, 0.4))
+    ticks = []
+    t0 = time.monotonic()
+    assert e.reopen(threading.Event(), lambda: ticks.append(time.monotonic()), deadline=t0 + 1.0) is False
+    dt = time.monotonic() - t0
+    assert 1.0 <= dt < 1.6, dt  # the deadline (max_seconds of the daemon) is kept while the bus is gone
+    assert e.stats.reopens == 0
+    gaps = [b - a for a, b in zip([t0] + ticks, ticks)]
+    assert len(ticks) >= 4 and max(gaps) <= 0.55, gaps  # the watchdog is fed at least every 0.5 s
+
+
+def test_reopen_stops_on_stop_and_backs_off():
+    import threading
+
+    e = _gone_edge(f"gone-{uuid.uuid4().hex[:6]}", (0.05, 0.2))
+    stop = threading.Event()
+    threading.Timer(0.6, stop.set).start()
+    attempts = []
+    t0 = time.monotonic()
+    assert e.reopen(stop, lambda: attempts.append(1)) is False
+    assert time.monotonic() - t0 < 1.2
+    # 0.05, 0.1, 0.2, 0.2 ... s between attempts: a handful, not a tight loop
+    assert 2 <= len(attempts) <= 12, len(attempts)

@@ -57,6 +57,10 @@ LOAD_ERRORS = {
     "signal_and_value": (set_in_section(BASE, "inputs.intake_temp", "value = 300.0"),
                          ["inputs.intake_temp", "not both"]),
     "toml_syntax": (BASE + "\n[bus\n", ["TOML syntax error"]),
+    "backoff_zero": (set_in_section(BASE, "bus", "reopen_backoff_s = [0.0, 5.0]"),
+                     ["bus.reopen_backoff_s", "0.01 <= first <= longest"]),
+    "backoff_reversed": (set_in_section(BASE, "bus", "reopen_backoff_s = [5.0, 1.0]"),
+                         ["bus.reopen_backoff_s", "0.01 <= first <= longest"]),
 }
 
 # errors found when the DBC mapping is resolved (InputCodec / OutputCodec), not by the schema
@@ -71,6 +75,8 @@ CODEC_ERRORS = {
                     ["dbc", "nothere.dbc", "file not found"]),
     "theta_limits_beyond_signal": (replace(BASE, "theta_max = 1.25", "theta_max = 8.0"),
                                    ["theta_max", "6.5535"]),
+    "status_message_lacks_signals": (replace(BASE, 'status_message = "RC_Status"', 'status_message = "ECU_Rail"'),
+                                     ["output.status_message", "ECU_Rail", "LearnState"]),
 }
 
 

@@ -82,5 +82,9 @@ def test_unusable_recordings_exit_2(tmp_path):
     bad.write_text("a,b\n1,2\n3,4\n")
     r = railcal("identify-sensor", str(bad))
     assert r.returncode == 2 and "needs the columns fe_predicted" in r.stderr
+    latin = tmp_path / "latin.csv"
+    latin.write_bytes("cycle,Temp\u00e9\n1,2\n".encode("latin-1"))
+    r = railcal("identify-sensor", str(latin))
+    assert r.returncode == 2 and "not a CSV railcal wrote" in r.stderr and "Traceback" not in r.stderr
     r = railcal("identify-sensor", str(tmp_path / "missing.csv"))
     assert r.returncode == 2 and "missing.csv" in r.stderr

@@ -79,3 +79,9 @@ def test_signed_value_fits_its_bits():
         assert p.pack(base | {"LastError": err}) == m.encode(base | {"LastError": err}, scaling=True, strict=True)
     with pytest.raises(EncodeRangeError):
         p.pack(base | {"LastError": 0.32768})
+
+
+def test_frame_encoder_refuses_unknown_signals_like_cantools():
+    enc = FrameEncoder(BENCH.get_message_by_name("RC_Status"))
+    with pytest.raises(EncodeRangeError, match="no signal Typo"):
+        enc.encode({"LearnState": 1, "Typo": 3})
