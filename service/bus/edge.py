@@ -347,35 +347,43 @@ class BusEdge:
         log.error("bus lost", extra={"error": str(exc)})
         self._shutdown_bus()
 
-    def reopen(self, stop: threading.Event, idle: Callable[[], None] | None = None,
-               deadline: float | None = None) -> bool:
-        """Reopen with bounded exponential backoff (``reopen_backoff_s``) until it works (True), or
-        ``stop`` is set or the ``time.monotonic()`` ``deadline`` passes (False); ``idle`` runs at
-        least every 0.5 s and once per attempt meanwhile (watchdog)."""
+    def open_with_backoff(self, stop: threading.Event, idle: Callable[[], None] | None = None,
+                          deadline: float | None = None, wait_first: bool = False) -> bool:
+        """Open, retrying with bounded exponential backoff (``reopen_backoff_s``), until it works
+        (True), or ``stop`` is set or the ``time.monotonic()`` ``deadline`` passes (False).
+        ``idle`` runs at least every 0.5 s and once per attempt meanwhile (watchdog);
+        ``wait_first``: wait the first backoff before the first attempt (a bus that just went away)."""
         lo, hi = self.cfg.reopen_backoff_s
-        delay = lo
+        delay, waiting = lo, wait_first
         while not stop.is_set():
-            end = time.monotonic() + delay
-            if deadline is not None:
-                end = min(end, deadline)
-            while not stop.is_set() and (left := end - time.monotonic()) > 0:
-                stop.wait(min(left, 0.5))
-                if idle is not None:
-                    idle()
-            if stop.is_set() or (deadline is not None and time.monotonic() >= deadline):
-                return False
+            if waiting:
+                end = time.monotonic() + delay if deadline is None else min(time.monotonic() + delay, deadline)
+                while not stop.is_set() and (left := end - time.monotonic()) > 0:
+                    stop.wait(min(left, 0.5))
+                    if idle is not None:
+                        idle()
+                if stop.is_set() or (deadline is not None and time.monotonic() >= deadline):
+                    return False
             if idle is not None:
                 idle()
             try:
                 self.open()
+                return True
             except BusError as exc:
-                log.warning("bus reopen failed", extra={"error": str(exc), "retry_in_s": min(delay * 2, hi)})
-                delay = min(delay * 2, hi)
-                continue
-            self.stats.reopens += 1
-            log.info("bus reopened", extra={"after_s": round(delay, 3)})
-            return True
+                delay = min(delay * 2, hi) if waiting else delay
+                waiting = True
+                log.error("cannot open bus", extra={"error": str(exc), "retry_in_s": delay})
         return False
+
+    def reopen(self, stop: threading.Event, idle: Callable[[], None] | None = None,
+               deadline: float | None = None) -> bool:
+        """After :meth:`lose`: :meth:`open_with_backoff`, counted and logged when it works."""
+        t0 = time.monotonic()
+        if not self.open_with_backoff(stop, idle, deadline, wait_first=True):
+            return False
+        self.stats.reopens += 1
+        log.info("bus reopened", extra={"after_s": round(time.monotonic() - t0, 3)})
+        return True
 
     # -- reader thread -------------------------------------------------------------------------------
     def start_reader(self, out: "queue.SimpleQueue") -> None:

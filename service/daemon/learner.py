@@ -165,7 +165,7 @@ class Learner:
         self.steady.reset()
         self.warmup.good = 0
         for e in self.cells.values():
-            e.load_pattern(e.pattern())
+            e.clear_errors()
 
     # -- per cycle ---------------------------------------------------------------------------------
     def cycle(self, s: CycleSample, trusted: bool = True) -> CycleResult:
@@ -226,7 +226,7 @@ class Learner:
         if speed is not None and fuel is not None:
             cell = self.cell_of(speed, fuel)
             if cell != self.cell:
-                self.eilc(cell).load_pattern(self.eilc(cell).pattern())  # clear stale errors of that cell
+                self.eilc(cell).clear_errors()  # its stored errors are stale
                 self.cell = cell
                 self.steady.reset()
                 freeze |= Freeze.NOT_STEADY

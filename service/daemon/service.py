@@ -129,8 +129,7 @@ class Daemon:
         (python-can's recv) get a reader thread and a queue (:meth:`_run_queued`)."""
         if self.cfg.bus.interface == "socketcan":
             self.edge.rx_wait_s = INLINE_WAIT_S
-        self._open_with_retry()
-        if self.stop_event.is_set():
+        if not self.edge.open_with_backoff(self.stop_event, self._feed_watchdog):
             return 0
         self._status_period = self.cfg.output.status_period_ms / 1000.0
         self._next_theta = self._next_status = time.monotonic()
@@ -153,7 +152,7 @@ class Daemon:
                 self._bus_lost()
                 edge.lose(exc)
                 self.notifier.status(f"bus lost ({exc}); reopening")
-                if not edge.reopen(stop, lambda: self.notifier.watchdog(time.monotonic()), deadline=t_end):
+                if not edge.reopen(stop, self._feed_watchdog, deadline=t_end):
                     return
                 self._bus_back()
                 if not edge.inline:  # the reopened socket has no bounded receive: a reader thread then
@@ -180,6 +179,9 @@ class Daemon:
             if self._periodic(t_end):
                 return
 
+    def _feed_watchdog(self) -> None:
+        self.notifier.watchdog(time.monotonic())
+
     def _received(self, item: can.Message, max_cycles: int | None) -> bool:
         """One received frame through the codec and the cycle path; True once ``max_cycles`` is reached."""
         self._frame(item)
@@ -200,18 +202,6 @@ class Daemon:
             self.notifier.status(self.status_text())
         self.notifier.watchdog(now_m)
         return t_end is not None and now_m >= t_end
-
-    def _open_with_retry(self) -> None:
-        lo, hi = self.cfg.bus.reopen_backoff_s
-        delay = lo
-        while not self.stop_event.is_set():
-            try:
-                self.edge.open()
-                return
-            except BusError as exc:
-                log.error("cannot open bus", extra={"error": str(exc), "retry_in_s": delay})
-                self.stop_event.wait(delay)
-                delay = min(delay * 2, hi)
 
     def _frame(self, msg: can.Message) -> None:
         self.recorder.frame(msg)

@@ -83,6 +83,11 @@ class Eilc:
         p = self._pos
         return self._dtheta[p:] + self._dtheta[:p]
 
+    def clear_errors(self) -> None:
+        """Forget the stored errors (after a gap or a cell change they no longer line up with the
+        iteration), keeping the applied pattern."""
+        self.load_pattern(self.pattern())
+
     def load_pattern(self, dtheta: list[float]) -> None:
         """Restore a stored dtheta pattern (oldest first); values are clamped, errors cleared."""
         if len(dtheta) != self._n:

@@ -10,8 +10,9 @@ SensorDynamics): a transport delay of ``d`` engine cycles, then a first-order la
 ``g`` and offset ``b`` absorb what the fit is not about (the fuel error theta corrects, sensor
 bias); with ``period = N`` an offset per cycle phase ``k mod N`` also absorbs the disturbance
 pattern that repeats every iteration (rail pressure waves locked to the engine: the very pattern
-the EILC learns), which would otherwise bias the lag. Steps in the fuel demand excite the dynamics: the fit uses windows around them, on a grid of
-delays and lags, and keeps the least-squares best. Pure numpy, no I/O.
+the EILC learns), which would otherwise bias the lag. Steps in the fuel demand excite the
+dynamics: the fit uses windows around them, on a grid of delays and lags, and keeps the
+least-squares best. Pure numpy, no I/O.
 """
 
 from __future__ import annotations
@@ -58,15 +59,21 @@ def find_steps(demand: np.ndarray, rel: float = 0.05, min_gap: int = 20) -> list
     return out
 
 
-def _lagged(x: np.ndarray, poles: np.ndarray) -> np.ndarray:
-    """First-order lag of ``x`` for every pole column: poles has shape (n, G); returns (n, G)."""
-    n, g = poles.shape
-    y = np.empty((n, g))
-    cur = np.full(g, x[0])
-    for k in range(n):
-        a = poles[k]
+def _lagged(x: np.ndarray, cycle_s: np.ndarray, taus: np.ndarray, keep: np.ndarray) -> np.ndarray:
+    """First-order lag of ``x`` for every time constant in ``taus`` (0 = no lag), pole
+    exp(-T_k / tau) per cycle, run over all cycles but kept only where ``keep`` is true:
+    returns (keep.sum(), len(taus))."""
+    with np.errstate(divide="ignore"):
+        inv_tau = np.where(taus > 0, 1.0 / np.where(taus > 0, taus, 1.0), np.inf)
+    y = np.empty((int(keep.sum()), len(taus)))
+    cur = np.full(len(taus), x[0])
+    j = 0
+    for k in range(len(x)):
+        a = np.exp(-cycle_s[k] * inv_tau)
         cur = a * cur + (1.0 - a) * x[k]
-        y[k] = cur
+        if keep[k]:
+            y[j] = cur
+            j += 1
     return y
 
 
@@ -122,8 +129,6 @@ def identify_sensor_dynamics(predicted: np.ndarray, measured: np.ndarray, speed_
         raise RecordingError("too few usable cycles around the fuel-demand steps")
 
     taus = np.arange(0.0, max_lag_s + 1e-12, lag_step_s)
-    with np.errstate(divide="ignore"):
-        poles = np.where(taus[None, :] > 0, np.exp(-cycle_s[:, None] / np.where(taus > 0, taus, 1.0)[None, :]), 0.0)
     phase = (np.arange(n) % max(period, 1))[fit]
 
     def demean(v: np.ndarray) -> np.ndarray:
@@ -147,7 +152,7 @@ def identify_sensor_dynamics(predicted: np.ndarray, measured: np.ndarray, speed_
             xd = np.concatenate([x[-d:], np.full(-d, x[-1])])
         else:
             xd = x
-        y = _lagged(xd, poles)[fit]
+        y = _lagged(xd, cycle_s, taus, fit)
         yc = demean(y)
         var = np.sum(yc ** 2, axis=0)
         cov = yc.T @ mf
