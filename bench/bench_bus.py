@@ -486,12 +486,15 @@ def _e2e_figures(c) -> dict:  # noqa: ANN001
         per = c.e2e_counts_by_message()
         total = c.e2e_counts()
         return {"e2e_lost_total": total.lost, "e2e_sequence_errors": total.wrong_sequence,
-                "per_message": {d.message.name: {"frames": d.frames, "lost": per[d.message.name].lost if d.message.name in per else None,
-                                                 "sequence_errors": per[d.message.name].wrong_sequence if d.message.name in per else None}
-                                for d in _decoders(c)}}
+                "per_message": {d.message.name: {
+                    "frames": d.frames,
+                    "lost": per[d.message.name].lost if d.message.name in per else None,
+                    "sequence_errors": per[d.message.name].wrong_sequence if d.message.name in per else None}
+                    for d in _decoders(c)}}
     return {"e2e_lost_total": sum(d.lost_total for d in c._all()),
             "e2e_sequence_errors": sum(d.sequence_errors for d in c._all()),
-            "per_message": {d.message.name: {"frames": d.frames, "lost": d.lost_total, "sequence_errors": d.sequence_errors}
+            "per_message": {d.message.name: {"frames": d.frames, "lost": d.lost_total,
+                                             "sequence_errors": d.sequence_errors}
                             for d in c._all()}}
 
 
@@ -651,7 +654,8 @@ def run_capacity(env: Env, name: str, stream: Stream, last_counter: int, kernel_
         subprocess.run([tool("canplayer"), "-t", "-I", str(stream.log)], check=True)
         fill_s = time.perf_counter() - t0
         if flood:
-            cangen = subprocess.Popen([tool("cangen"), env.channel, "-g", "0", "-e", "-I", "r", "-L", "8", "-D", "r", "-i"],
+            cangen = subprocess.Popen([tool("cangen"), env.channel,
+                                       "-g", "0", "-e", "-I", "r", "-L", "8", "-D", "r", "-i"],
                                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
             time.sleep(0.5)
         os.kill(p.pid, signal.SIGCONT)
@@ -786,7 +790,8 @@ def run_live(env: Env, stream: Stream, duration: float, filters: list[str]) -> d
         p, res = env.start_worker("live", spec)
         spy_log, peer_log = env.tmp / "spy.log", env.tmp / "peer.log"
         spy_out, peer_out = open(spy_log, "wb"), open(peer_log, "wb")
-        spy = subprocess.Popen([tool("candump"), "-L", f"{env.channel},{ECU_ENGINE:03X}:C00007FF,{RC_THETA:03X}:C00007FF"],
+        spy = subprocess.Popen([tool("candump"), "-L",
+                                f"{env.channel},{ECU_ENGINE:03X}:C00007FF,{RC_THETA:03X}:C00007FF"],
                                stdout=spy_out, stderr=subprocess.DEVNULL)
         cd = subprocess.Popen([tool("candump"), "-L", ",".join([env.channel] + filters)],
                               stdout=peer_out, stderr=subprocess.DEVNULL)
@@ -946,10 +951,10 @@ def run_verify(cycles: list[list[tuple[int, bytes]]], state_dir: Path, seed: int
     mismatches, signal_checks, signal_mismatches, first = 0, 0, 0, None
     for i, (a, e, d) in enumerate(frames):
         t = 1000.0 + i * 0.0003
-        ra = [(ch.name, v, type(v)) for ch, v in fast.decode(can.Message(timestamp=t, arbitration_id=a, is_extended_id=e,
-                                                                        data=d, check=False))]
-        rb = [(ch.name, v, type(v)) for ch, v in ref.decode(can.Message(timestamp=t, arbitration_id=a, is_extended_id=e,
-                                                                       data=d, check=False))]
+        ra = [(ch.name, v, type(v)) for ch, v in fast.decode(
+            can.Message(timestamp=t, arbitration_id=a, is_extended_id=e, data=d, check=False))]
+        rb = [(ch.name, v, type(v)) for ch, v in ref.decode(
+            can.Message(timestamp=t, arbitration_id=a, is_extended_id=e, data=d, check=False))]
         if ra != rb or fast.rejections != ref.rejections or fast.unknown_frames != ref.unknown_frames \
                 or state(fast) != state(ref):
             mismatches += 1
@@ -987,7 +992,8 @@ def report(res: dict) -> str:
     if cap:
         L.append("")
         L.append(f"1. receive path: backlog drain, 6 relevant frames per engine cycle; flood = "
-                 f"{m['flood_ratio']} unrelated frames per relevant one{' + cangen -g 0' if m['interface'] == 'socketcan' else ''}")
+                 f"{m['flood_ratio']} unrelated frames per relevant one"
+                 f"{' + cangen -g 0' if m['interface'] == 'socketcan' else ''}")
         L.append(f"   {'condition':28s} {'relevant/s':>10s} {'per core/s':>10s} {'CPU ms/1000':>11s} "
                  f"{'rx/s':>8s} {'ms/1000 rx':>10s} {'lost':>5s} {'drops':>6s}")
         for r in cap:
@@ -998,20 +1004,24 @@ def report(res: dict) -> str:
                      f"{r['received_per_s']:8.0f} {r['cpu_us_per_received']:10.1f} {lost:5d} {r['kernel_drops']:6d}")
         cd = res.get("candump_capacity")
         if cd:
-            L.append(f"   {'candump (same quiet backlog)':28s} {cd['frames_per_s']:10.0f} {cd['frames_per_core_s']:10.0f} "
-                     f"{cd['cpu_us_per_frame']:11.1f}")
+            L.append(f"   {'candump (same quiet backlog)':28s} {cd['frames_per_s']:10.0f} "
+                     f"{cd['frames_per_core_s']:10.0f} {cd['cpu_us_per_frame']:11.1f}")
     lv = res.get("loss")
     if lv:
         L.append("")
+        lossless = (lv['relevant_lost'] == 0 and lv['e2e_lost'] == 0 and lv['kernel_drops'] == 0
+                    and lv['e2e_sequence_errors'] == 0)
         L.append(f"2. loss: {lv['frames_sent']} frames in {lv['duration_s']:.0f} s = {lv['rate_fps']:.0f} frames/s "
                  f"(relevant {lv['relevant_sent'] / lv['duration_s']:.0f}/s, {m['cycles_per_s']:.0f} cycles/s), "
                  f"played in {lv['played_s']:.1f} s, SO_RCVBUF {fmt(lv['rcvbuf_bytes'], 'd')} B")
         L.append(f"   relevant sent {lv['relevant_sent']}  received {lv['relevant_received']}  "
-                 f"lost {lv['relevant_lost']}  E2E gaps {lv['e2e_lost']}  E2E sequence errors {lv['e2e_sequence_errors']}  "
+                 f"lost {lv['relevant_lost']}  E2E gaps {lv['e2e_lost']}  "
+                 f"E2E sequence errors {lv['e2e_sequence_errors']}  "
                  f"kernel drops {lv['kernel_drops']}  missed cycles {lv['missed_cycles']}  -> "
-                 f"{'PASS' if lv['relevant_lost'] == 0 and lv['e2e_lost'] == 0 and lv['kernel_drops'] == 0 and lv['e2e_sequence_errors'] == 0 else 'FAIL'} (target 0)")
+                 f"{'PASS' if lossless else 'FAIL'} (target 0)")
         L.append(f"   daemon CPU {lv['cpu_us_per_relevant']:.1f} us per relevant frame "
-                 f"({lv['cpu_load_pct']:.1f} % of one core), rejected {lv['rejected']} {lv['rejected_by_reason'] or ''}")
+                 f"({lv['cpu_load_pct']:.1f} % of one core), "
+                 f"rejected {lv['rejected']} {lv['rejected_by_reason'] or ''}")
         tr = lv.get("cpu_trend") or []
         if tr:
             loads = [t["cpu_load_pct"] for t in tr]
@@ -1022,7 +1032,8 @@ def report(res: dict) -> str:
         L.append("")
         L.append(f"3. latency ECU_Engine (new CycleCounter) -> RC_Theta (CycleRef), "
                  f"{'candump kernel timestamps' if m['interface'] == 'socketcan' else 'spy bus timestamps'}")
-        L.append(f"   cycles {la['cycles']}  answered {la['answered']}  p50 {la['p50_ms']:.3f} ms  p99 {la['p99_ms']:.3f} ms  "
+        L.append(f"   cycles {la['cycles']}  answered {la['answered']}  "
+                 f"p50 {la['p50_ms']:.3f} ms  p99 {la['p99_ms']:.3f} ms  "
                  f"max {la['max_ms']:.3f} ms  -> {'PASS' if la['p99_ms'] < tgt and la['cycles'] >= 5000 else 'FAIL'} "
                  f"(target p99 < {tgt:g} ms over >= 5000 cycles)")
     co = res.get("compute")
@@ -1040,13 +1051,15 @@ def report(res: dict) -> str:
         if pe:
             L.append(f"   live run: railcal {pe['railcal_cpu_us_per_relevant']:.1f} us/frame (/proc utime+stime), "
                      f"candump {pe['cpu_us_per_frame']:.1f} us/frame over {pe['frames']} frames -> CPU ratio "
-                     f"{pe['cpu_ratio']:.2f}x  ({'PASS' if pe['cpu_ratio'] <= TARGETS['vm_cpu_ratio'] else 'FAIL'}, target <= 5x)")
+                     f"{pe['cpu_ratio']:.2f}x  "
+                     f"({'PASS' if pe['cpu_ratio'] <= TARGETS['vm_cpu_ratio'] else 'FAIL'}, target <= 5x)")
             L.append(f"   frames/s received in that run: railcal {lv['relevant_received'] / lv['played_s']:.0f}, "
                      f"candump {pe['frames'] / lv['played_s']:.0f} -> ratio "
                      f"{lv['relevant_received'] / max(pe['frames'], 1):.3f}")
         if cd and cap:
             q = cap[0]
-            L.append(f"   backlog drain: railcal {q['relevant_per_s']:.0f} frames/s, {q['process_cpu_us_per_relevant']:.1f} us/frame; "
+            L.append(f"   backlog drain: railcal {q['relevant_per_s']:.0f} frames/s, "
+                     f"{q['process_cpu_us_per_relevant']:.1f} us/frame; "
                      f"candump {cd['frames_per_s']:.0f} frames/s, {cd['cpu_us_per_frame']:.1f} us/frame -> "
                      f"frames/s ratio {q['relevant_per_s'] / cd['frames_per_s']:.3f}, CPU ratio "
                      f"{q['process_cpu_us_per_relevant'] / cd['cpu_us_per_frame']:.2f}x")
@@ -1083,7 +1096,8 @@ def main(argv: list[str] | None = None) -> int:
                          "= the bench DBC's nominal ECU+LAMBDA+BENCH rate; a 6000 rpm engine makes 50)")
     ap.add_argument("--backlog-cycles", type=int, default=None,
                     help="engine cycles in the quiet backlog (default: 12000 virtual, 1500 socketcan)")
-    ap.add_argument("--flood-ratio", type=int, default=10, help="unrelated frames per relevant one in the flood backlog")
+    ap.add_argument("--flood-ratio", type=int, default=10,
+                    help="unrelated frames per relevant one in the flood backlog")
     ap.add_argument("--only", default="verify,compute,capacity,loss", help="sections to run (comma separated)")
     ap.add_argument("--cache", default=None, help="where generated ECU streams are kept (default out/bench/cache)")
     ap.add_argument("--prepare", action="store_true", help="only generate (and cache) the ECU streams, then exit")
@@ -1157,11 +1171,13 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"[{time.perf_counter() - t_start:4.0f} s] capacity: {name} ({stream.n} frames) ...", flush=True)
                 res["capacity"].append(run_capacity(env, name, stream, n - 1, kf, fl, a.flood_ratio))
             if sc:
-                print(f"[{time.perf_counter() - t_start:4.0f} s] capacity: candump on the quiet backlog ...", flush=True)
+                print(f"[{time.perf_counter() - t_start:4.0f} s] capacity: candump on the quiet backlog ...",
+                      flush=True)
                 res["candump_capacity"] = run_candump_capacity(env, quiet, candump_filters(cfg))
         if "loss" in sections:
             live = streams()["live"]
-            print(f"[{time.perf_counter() - t_start:4.0f} s] loss/latency: {live.n} frames over {duration:.0f} s ...", flush=True)
+            print(f"[{time.perf_counter() - t_start:4.0f} s] loss/latency: {live.n} frames over {duration:.0f} s ...",
+                  flush=True)
             res["loss"] = run_live(env, live, duration, candump_filters(cfg) if sc else [])
     finally:
         res["meta"]["elapsed_s"] = time.perf_counter() - t_start

@@ -22,9 +22,10 @@ import os
 import sys
 import tomllib
 import traceback
+from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Annotated, Any, Iterator, NoReturn, Optional
+from typing import Annotated, Any, NoReturn
 
 import typer
 from rich.console import Console, ConsoleDimensions
@@ -65,7 +66,7 @@ console = PipeConsole()
 err_console = PipeConsole(stderr=True)
 
 JsonFlag = Annotated[bool, typer.Option("--json", help="print the summary as JSON on stdout instead of the table")]
-JsonFile = Annotated[Optional[Path], typer.Option("--json-file", metavar="PATH",
+JsonFile = Annotated[Path | None, typer.Option("--json-file", metavar="PATH",
                                                   help="also write the summary as JSON to PATH (atomically)")]
 
 _debug = False
@@ -343,6 +344,6 @@ def parse_cycle_window(option: str, text: str | None) -> tuple[int, int] | None:
 LateShare = Annotated[float, typer.Option(min=0.0, max=1.0, help="fault injection: this seeded share of the "
                                           "answers misses the ECU's latch (the injection uses the answer before)")]
 """``--late-share`` of ``demo`` and ``ecu-sim``."""
-Fallback = Annotated[Optional[str], typer.Option(help="fault injection: FIRST-LAST engine cycles in which the "
+Fallback = Annotated[str | None, typer.Option(help="fault injection: FIRST-LAST engine cycles in which the "
                                                 "ECU ignores railcal (theta = 1)")]
 """``--fallback`` of ``demo`` and ``ecu-sim`` (parsed by :func:`parse_cycle_window`)."""

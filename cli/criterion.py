@@ -2,19 +2,30 @@
 
 from __future__ import annotations
 
-from typing import Annotated, Optional
+from typing import Annotated
 
 import typer
 
-from railcal.cli.common import (EXIT_FAIL, JsonFile, JsonFlag, boundary, console, load_scenario_arg, parse_gains,
-                                print_json, save_json, summary_table)
+from railcal.cli.common import (
+    EXIT_FAIL,
+    JsonFile,
+    JsonFlag,
+    boundary,
+    console,
+    load_scenario_arg,
+    parse_gains,
+    print_json,
+    save_json,
+    summary_table,
+)
 from railcal.sim.offline import point_criterion
 
 
 @boundary
 def command(
-    scenario: Annotated[str, typer.Option("--scenario", "-s", help="shipped scenario name or TOML file")] = "paper-case1",
-    gains: Annotated[Optional[str], typer.Option(help="'L,K' (default: the scenario's)")] = None,
+    scenario: Annotated[str, typer.Option("--scenario", "-s",
+                                          help="shipped scenario name or TOML file")] = "paper-case1",
+    gains: Annotated[str | None, typer.Option(help="'L,K' (default: the scenario's)")] = None,
     json_flag: JsonFlag = False,
     json_file: JsonFile = None,
 ) -> None:

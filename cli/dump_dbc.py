@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated
 
 import typer
 
@@ -14,7 +14,7 @@ from railcal.sim.ecu import bench_dbc_path
 
 @boundary
 def command(
-    dbc: Annotated[Optional[list[Path]], typer.Argument(help="DBC files (default: the bench DBC dbc/railcal.dbc)")] = None,
+    dbc: Annotated[list[Path] | None, typer.Argument(help="DBC files (default: the bench DBC dbc/railcal.dbc)")] = None,
     json_flag: JsonFlag = False,
     json_file: JsonFile = None,
 ) -> None:

@@ -4,19 +4,32 @@ from __future__ import annotations
 
 import signal
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated
 
 import can
 import typer
 
 from railcal import logs
-from railcal.cli.common import (JsonFile, JsonFlag, boundary, console, fail, json_text, load_scenario_arg, print_json,
-                                summary_table, parse_cycle_window, LateShare, Fallback)
+from railcal.cli.common import (
+    Fallback,
+    JsonFile,
+    JsonFlag,
+    LateShare,
+    boundary,
+    console,
+    fail,
+    json_text,
+    load_scenario_arg,
+    parse_cycle_window,
+    print_json,
+    summary_table,
+)
 from railcal.diag.records import check_format, ecu_rows, ecu_start, write_record
 from railcal.fileio import StagedOutputs
 from railcal.sim.ecu import EcuRecord, EcuSimulator
 from railcal.sim.metrics import fuel_summary
 from railcal.sim.report import fuel_rows, never_as_none
+
 
 @boundary
 def command(
@@ -24,21 +37,30 @@ def command(
     interface: Annotated[str, typer.Option(help="python-can interface")] = "socketcan",
     channel: Annotated[str, typer.Option(help="python-can channel")] = "vcan0",
     speed: Annotated[float, typer.Option(min=0.1, max=50, help="engine time / wall time")] = 1.0,
-    cycles: Annotated[Optional[int], typer.Option(min=1, help="stop after this many cycles")] = None,
-    theta_timeout_ms: Annotated[float, typer.Option(min=1, max=60000, help="fall back to theta = 1 after this (engine time)")] = 500.0,
-    lockstep_ms: Annotated[float, typer.Option(min=0, max=60000, help="wait up to this (wall ms) for the theta answering each cycle; 0 = real time")] = 0.0,
-    mute: Annotated[Optional[list[str]], typer.Option(help="fault injection: MESSAGE@FIRST-LAST (engine cycles) not sent")] = None,
+    cycles: Annotated[int | None, typer.Option(min=1, help="stop after this many cycles")] = None,
+    theta_timeout_ms: Annotated[float, typer.Option(
+        min=1, max=60000, help="fall back to theta = 1 after this (engine time)")] = 500.0,
+    lockstep_ms: Annotated[float, typer.Option(
+        min=0, max=60000, help="wait up to this (wall ms) for the theta answering each cycle; 0 = real time")] = 0.0,
+    mute: Annotated[list[str] | None, typer.Option(
+        help="fault injection: MESSAGE@FIRST-LAST (engine cycles) not sent")] = None,
     late_share: LateShare = 0.0,
     fallback: Fallback = None,
     json_flag: JsonFlag = False,
     json_file: JsonFile = None,
-    csv_out: Annotated[Optional[Path], typer.Option("--csv", help="write the per-cycle ground truth "
+    csv_out: Annotated[Path | None, typer.Option("--csv", help="write the per-cycle ground truth "
                                                                   "(cycle record: .csv, or .mf4)")] = None,
-    xcp: Annotated[bool, typer.Option("--xcp", help="serve XCP on CAN (dbc/railcal-ecu.a2l): theta from the ECU's characteristic")] = False,
-    xcp_map: Annotated[bool, typer.Option("--xcp-map", help="with --xcp: theta per cell from InjCorr_ThetaMap")] = False,
-    xcp_fallback_ms: Annotated[float, typer.Option(help="with --xcp: master silence before the reference page (wall ms)")] = 1000.0,
-    xcp_mute: Annotated[Optional[str], typer.Option(help="with --xcp: fault injection CYCLE:SECONDS, the slave silent from that cycle")] = None,
-    xcp_cycle_ref: Annotated[Optional[str], typer.Option(help="with --xcp and --lockstep-ms: the characteristic the daemon writes cycle references into (InjCorr_ThetaCycleRef)")] = None,
+    xcp: Annotated[bool, typer.Option(
+        "--xcp", help="serve XCP on CAN (dbc/railcal-ecu.a2l): theta from the ECU's characteristic")] = False,
+    xcp_map: Annotated[bool, typer.Option(
+        "--xcp-map", help="with --xcp: theta per cell from InjCorr_ThetaMap")] = False,
+    xcp_fallback_ms: Annotated[float, typer.Option(
+        help="with --xcp: master silence before the reference page (wall ms)")] = 1000.0,
+    xcp_mute: Annotated[str | None, typer.Option(
+        help="with --xcp: fault injection CYCLE:SECONDS, the slave silent from that cycle")] = None,
+    xcp_cycle_ref: Annotated[str | None, typer.Option(
+        help="with --xcp and --lockstep-ms: the characteristic the daemon writes cycle references into "
+             "(InjCorr_ThetaCycleRef)")] = None,
 ) -> None:
     """Broadcast the bench DBC's frames, apply received theta, fall back to 1 when theta stops.
 

@@ -7,14 +7,25 @@ from typing import Annotated
 
 import typer
 
-from railcal.cli.common import (EXIT_FAIL, JsonFile, JsonFlag, boundary, console, fail, print_json, reading, save_json,
-                                summary_table)
+from railcal.cli.common import (
+    EXIT_FAIL,
+    JsonFile,
+    JsonFlag,
+    boundary,
+    console,
+    fail,
+    print_json,
+    reading,
+    save_json,
+    summary_table,
+)
 from railcal.diag.records import CycleRecord, read_record
 from railcal.errors import RecordingError
 from railcal.numerics.identify import identify_sensor_dynamics
 
 # The actuation latency in cycles, by producer: the simulator applies theta(k) to the fuel of
-# cycle k; on the bus the daemon answers cycle k before the ECU injects it (it takes a frame's speed and fuel before its counter closes the cycle), so theta(k) fuels cycle k there too. The lead is
+# cycle k; on the bus the daemon answers cycle k before the ECU injects it (it takes a frame's speed
+# and fuel before its counter closes the cycle), so theta(k) fuels cycle k there too. The lead is
 # that latency + 1 + the delay found. A record whose header line is gone counts as a bus recording.
 _ACTUATION: dict[str, int] = {}
 _NEEDED = ("fe_predicted", "fe_measured", "rpm", "fuel_desired_mg")
@@ -41,7 +52,8 @@ def read_cycles(path: Path) -> CycleRecord:
 def command(
     recording: Annotated[Path, typer.Argument(help="per-cycle record (.csv or .mf4) of simulate, replay, record or "
                                                    "the daemon's [record] cycles_csv")],
-    period: Annotated[int, typer.Option(help="cycles per iteration N (per-phase offsets absorb the repeating pattern)", min=1)] = 10,
+    period: Annotated[int, typer.Option(
+        help="cycles per iteration N (per-phase offsets absorb the repeating pattern)", min=1)] = 10,
     max_delay: Annotated[int, typer.Option(help="longest transport delay tried, cycles", min=0, max=50)] = 5,
     max_lag: Annotated[float, typer.Option(help="longest lag tried, s", min=0.0, max=5.0)] = 0.5,
     json_flag: JsonFlag = False,

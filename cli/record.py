@@ -4,12 +4,21 @@ from __future__ import annotations
 
 import threading
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated
 
 import typer
 
-from railcal.cli.common import (EXIT_FAIL, JsonFile, JsonFlag, boundary, err_console, fail, json_text,
-                                load_daemon_config, print_json)
+from railcal.cli.common import (
+    EXIT_FAIL,
+    JsonFile,
+    JsonFlag,
+    boundary,
+    err_console,
+    fail,
+    json_text,
+    load_daemon_config,
+    print_json,
+)
 from railcal.diag import bus_section, open_bus, sigterm_sets
 from railcal.diag.mf4 import is_mf4, require_mdf
 from railcal.diag.record import record
@@ -37,10 +46,10 @@ def command(
                                                          "daemon's report (.csv, or .mf4)")],
     log_out: Annotated[Path, typer.Option("--log", help="every raw frame; format by suffix: "
                                                          ".blf .asc .log .csv .trc .mf4")],
-    interface: Annotated[Optional[str], typer.Option(help="override bus.interface")] = None,
-    channel: Annotated[Optional[str], typer.Option(help="override bus.channel")] = None,
-    duration: Annotated[Optional[float], typer.Option(min=0.01, help="stop after this many seconds")] = None,
-    cycles: Annotated[Optional[int], typer.Option(min=1, help="stop after this many engine cycles")] = None,
+    interface: Annotated[str | None, typer.Option(help="override bus.interface")] = None,
+    channel: Annotated[str | None, typer.Option(help="override bus.channel")] = None,
+    duration: Annotated[float | None, typer.Option(min=0.01, help="stop after this many seconds")] = None,
+    cycles: Annotated[int | None, typer.Option(min=1, help="stop after this many engine cycles")] = None,
     json_flag: JsonFlag = False,
     json_file: JsonFile = None,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="no progress display")] = False,
@@ -100,7 +109,8 @@ def _record(bus, cfg, config, out: StagedOutputs, log_out, csv_out, duration, cy
         return record(bus, cfg, log_tmp, csv_tmp, duration, cycles, config.parent, stop)
     except OSError as exc:
         if exc.filename is None or str(exc.filename) in (str(log_tmp), str(csv_tmp)):
-            name = log_out if str(exc.filename) == str(log_tmp) else csv_out if exc.filename else f"{log_out}, {csv_out}"
+            name = (log_out if str(exc.filename) == str(log_tmp)
+                    else csv_out if exc.filename else f"{log_out}, {csv_out}")
             raise OSError(exc.errno, exc.strerror or str(exc), str(name)) from None
         raise
     finally:

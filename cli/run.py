@@ -5,7 +5,7 @@ from __future__ import annotations
 import faulthandler
 import signal
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated
 
 import typer
 
@@ -17,10 +17,10 @@ from railcal.daemon.service import Daemon
 @boundary
 def command(
     config: Annotated[Path, typer.Option("--config", "-c", help="daemon configuration (TOML)")],
-    channel: Annotated[Optional[str], typer.Option(help="override bus.channel")] = None,
-    interface: Annotated[Optional[str], typer.Option(help="override bus.interface")] = None,
-    state_dir: Annotated[Optional[Path], typer.Option(help="override state.directory")] = None,
-    max_cycles: Annotated[Optional[int], typer.Option(min=1, help="stop after this many engine cycles")] = None,
+    channel: Annotated[str | None, typer.Option(help="override bus.channel")] = None,
+    interface: Annotated[str | None, typer.Option(help="override bus.interface")] = None,
+    state_dir: Annotated[Path | None, typer.Option(help="override state.directory")] = None,
+    max_cycles: Annotated[int | None, typer.Option(min=1, help="stop after this many engine cycles")] = None,
 ) -> None:
     """Read the ECU's frames, learn theta, write it back; stop cleanly on SIGTERM/SIGINT."""
     cfg = load_daemon_config(config)

@@ -31,10 +31,11 @@ import errno
 import os
 import stat
 import tempfile
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import IO, Callable, Iterator
+from typing import IO
 
 __all__ = ["StagedOutputs", "atomic_open", "atomic_path", "atomic_write_bytes", "atomic_write_text",
            "temp_suffix"]
@@ -265,7 +266,7 @@ class StagedOutputs:
             self.discard()
             raise
 
-    def __enter__(self) -> "StagedOutputs":
+    def __enter__(self) -> StagedOutputs:
         return self
 
     def __exit__(self, exc_type, exc, tb) -> bool:

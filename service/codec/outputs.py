@@ -63,7 +63,7 @@ class FastPacker:
         return bytes(x | y for x, y in zip(le.to_bytes(self.length, "little"), b))
 
     @classmethod
-    def build(cls, message: Message) -> "FastPacker | None":
+    def build(cls, message: Message) -> FastPacker | None:
         if message.is_multiplexed() or getattr(message, "is_container", False) or message.length > 64 \
                 or any(s.is_float or s.conversion.is_float for s in message.signals):
             return None

@@ -15,8 +15,8 @@ check). The daemon only calls :meth:`OutputRoute.deliver`.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import can
 from cantools.database.can import Message
@@ -95,7 +95,7 @@ class ThetaForm:
     offset: float = 0.0
 
     @classmethod
-    def named(cls, form: str, scale: float = 1.0, offset: float = 0.0) -> "ThetaForm":
+    def named(cls, form: str, scale: float = 1.0, offset: float = 0.0) -> ThetaForm:
         if form == "factor":
             return cls(1.0, 0.0)
         if form == "percent":

@@ -15,8 +15,8 @@ Closed cycles go to the learner (when the chain has one) and then to ``on_cycle`
 
 from __future__ import annotations
 
+from collections.abc import Callable, Iterable
 from pathlib import Path
-from typing import Callable, Iterable
 
 import can
 

@@ -16,8 +16,15 @@ import can
 
 from railcal.codec.dbcload import DbcSet
 from railcal.codec.routes import OutputRoute, ThetaReport, build_route
-from railcal.codec.status import (FAULT_TABLE, FREEZE_TABLE, LEARN_STATES, StatusCodec, StatusReport, describe_faults,
-                                  describe_freeze)
+from railcal.codec.status import (
+    FAULT_TABLE,
+    FREEZE_TABLE,
+    LEARN_STATES,
+    StatusCodec,
+    StatusReport,
+    describe_faults,
+    describe_freeze,
+)
 from railcal.config import BusSection, DaemonConfig
 from railcal.errors import BusError
 
@@ -85,7 +92,7 @@ class DaemonFrames:
         self._theta_ids = route.sent_ids() or {(f["can_id"], f["extended"]) for f in route.receive_filters()}
 
     @classmethod
-    def from_config(cls, cfg: DaemonConfig, dbcs: DbcSet, base_dir=None) -> "DaemonFrames":
+    def from_config(cls, cfg: DaemonConfig, dbcs: DbcSet, base_dir=None) -> DaemonFrames:
         out = cfg.output
         lc = cfg.learning
         if out.route == "xcp":

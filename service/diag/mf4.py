@@ -24,7 +24,7 @@ import os
 import queue
 import threading
 import time
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
@@ -186,7 +186,7 @@ class SegmentedMF4Log:
 
     def _names(self, first_ts: float) -> tuple[Path, Path]:
         t = first_ts if first_ts >= EPOCH_2000 else time.time()
-        stamp = datetime.fromtimestamp(t, timezone.utc).strftime("%Y%m%dT%H%M%SZ")
+        stamp = datetime.fromtimestamp(t, UTC).strftime("%Y%m%dT%H%M%SZ")
         stem = self._pattern_stem()
         while True:
             self._seq += 1

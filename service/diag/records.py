@@ -30,10 +30,11 @@ import math
 import os
 import re
 import time
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
-from typing import IO, Any, Iterable, Literal, Mapping
+from typing import IO, Any, Literal
 
 import numpy as np
 
@@ -254,7 +255,7 @@ def header_line(producer: str, start_epoch: float | None) -> str:
     """The comment line above the column names (no comma in it: a spreadsheet keeps it in one cell)."""
     parts = [TAG, f"schema={SCHEMA}", f"producer={producer}", f"railcal={__version__}"]
     if start_epoch is not None:
-        iso = datetime.fromtimestamp(start_epoch, timezone.utc).isoformat(timespec="microseconds")
+        iso = datetime.fromtimestamp(start_epoch, UTC).isoformat(timespec="microseconds")
         parts += [f"start_epoch_s={start_epoch:.6f}", f"start={iso}"]
     return "# " + "; ".join(parts)
 
@@ -375,7 +376,7 @@ class RecordWriter:
             self.rotations += 1
             self._open("w")
 
-    def write_all(self, rows: Iterable[Mapping[str, Any]]) -> "RecordWriter":
+    def write_all(self, rows: Iterable[Mapping[str, Any]]) -> RecordWriter:
         for r in rows:
             self.write(r)
         return self
@@ -393,7 +394,7 @@ class RecordWriter:
             self._f.close()
             self._f = None
 
-    def __enter__(self) -> "RecordWriter":
+    def __enter__(self) -> RecordWriter:
         return self
 
     def __exit__(self, exc_type, exc, tb) -> None:
@@ -438,7 +439,7 @@ def _write_mf4(path: Path, producer: str, start_epoch: float | None, cols: dict[
         raise ValueError("every row of an MF4 record needs time_s")
     mdf = MDF(version="4.10")
     if start_epoch is not None:
-        mdf.header.start_time = datetime.fromtimestamp(start_epoch, timezone.utc)
+        mdf.header.start_time = datetime.fromtimestamp(start_epoch, UTC)
     mdf.header.comment = header_line(producer, start_epoch)
     mdf.header.author = f"railcal {__version__}"
     signals = []

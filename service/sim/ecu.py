@@ -348,7 +348,8 @@ class EcuSimulator:
         message once, then the injection. Returns the cycle length (s). For fuzzing and benchmarks."""
         self.cycle = k
         cycle_s = 120.0 / self.point(k).speed_rpm
-        for name in ("LAMBDA_Status", "ECU_Engine") + tuple(n for n in SENDS if n not in ("LAMBDA_Status", "ECU_Engine")):
+        first = ("LAMBDA_Status", "ECU_Engine")
+        for name in first + tuple(n for n in SENDS if n not in first):
             self.send(name)
         self._inject_and_burn(k, t0, cycle_s)
         return cycle_s

@@ -156,7 +156,7 @@ class Capture:
             self.bus.shutdown()
         return self.messages
 
-    def __enter__(self) -> "Capture":
+    def __enter__(self) -> Capture:
         return self
 
     def __exit__(self, *exc) -> None:

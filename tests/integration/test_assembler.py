@@ -22,7 +22,7 @@ def test_counter_increments_close_cycles_and_repeats_do_not():
     t = 0.0
     samples = []
     for k in range(5):
-        for rep in range(10):  # ECU_Engine every 10 ms, the counter changes every 100 ms
+        for _rep in range(10):  # ECU_Engine every 10 ms, the counter changes every 100 ms
             s = a.update("cycle_counter", float(k), t)  # decoded before the frame's other signals
             a.update("engine_speed", 1200.0 + k, t)
             if s is not None:

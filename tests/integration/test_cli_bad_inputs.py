@@ -24,11 +24,10 @@ from importlib import resources
 from pathlib import Path
 
 import pytest
+from conftest import ROOT, subprocess_env
 from typer.testing import CliRunner
 
 from railcal.cli.app import COMMANDS, app
-
-from conftest import ROOT, subprocess_env
 
 BAD = ROOT / "tests" / "data" / "bad"
 GOOD_LOG = ROOT / "tests" / "data" / "demo-case1.blf"
@@ -189,7 +188,7 @@ SUBPROCESS_SAMPLE = [
     f"check-config:{GEN}/data-id-range.toml", "simulate:directory.toml", f"simulate:{GEN}/seed-negative.toml",
     "simulate:--cycles 1e20", "simulate:--csv out/none/x.csv", "replay:corrupt.blf", "replay:empty.blf",
     "replay:truncated.blf", "identify-sensor:latin1.csv", "plot:garbage.csv", "demo:--route nope",
-    "record:--config {} --csv out/c.csv --log out/f.unknown --duration 0.1".format(BENCH_TOML),
+    f"record:--config {BENCH_TOML} --csv out/c.csv --log out/f.unknown --duration 0.1",
     "ecu-sim:--interface no-such-interface", "dump-dbc:not-a-dbc.dbc", "install-service:--bitrate 1",
 ]
 

@@ -21,12 +21,11 @@ from pathlib import Path
 
 import pytest
 import typer
+from conftest import ROOT, subprocess_env
 from typer.testing import CliRunner
 
 import railcal
 from railcal.cli.app import COMMANDS, app
-
-from conftest import ROOT, subprocess_env
 
 DATA = ROOT / "tests" / "data"
 LOG, LOG_CFG = DATA / "demo-case1.blf", DATA / "demo-case1.toml"

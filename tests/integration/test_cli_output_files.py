@@ -15,10 +15,9 @@ from pathlib import Path
 
 import can
 import pytest
+from conftest import subprocess_env
 
 from railcal.fileio import StagedOutputs, atomic_open, atomic_path, atomic_write_bytes, atomic_write_text, temp_suffix
-
-from conftest import subprocess_env
 
 RAILCAL = Path(sys.executable).with_name("railcal")
 
@@ -47,7 +46,7 @@ def test_a_failing_writer_leaves_the_old_file_and_no_temporary(tmp_path):
     with pytest.raises(ZeroDivisionError):
         with atomic_open(target) as f:
             f.write("half of a new result\n")
-            1 / 0
+            raise ZeroDivisionError("the writer fails half-way")
     assert target.read_text() == "previous result\n" and entries(tmp_path) == ["run.csv"]
     with pytest.raises(OSError) as exc:
         with atomic_path(target) as tmp:

@@ -13,12 +13,11 @@ from collections import Counter
 
 import can
 import pytest
+from conftest import BENCH_TOML, FrameFactory
 
 from railcal.codec.e2e import COUNTER_INVALID, compute_crc, layout_from_message
 from railcal.codec.inputs import RATE_RESYNC, InputCodec
 from railcal.config import load_config
-
-from conftest import BENCH_TOML, FrameFactory
 
 GOOD = {
     "ECU_Engine": {"EngineSpeed": 1200.0, "CycleCounter": 7, "FuelDesired": 20.0},

@@ -14,13 +14,12 @@ from pathlib import Path
 import can
 import cantools
 import pytest
+from conftest import daemon_config, running_daemon, wait_until
 
 from railcal.codec.e2e import COUNTER_MAX, E2ECounts, compute_crc, layout_from_message
 from railcal.codec.inputs import InputCodec
 from railcal.config import load_config
 from railcal.daemon.assembler import CycleAssembler
-
-from conftest import daemon_config, running_daemon, wait_until
 
 ROOT = Path(__file__).resolve().parents[2]
 BLF = ROOT / "tests" / "data" / "demo-case1.blf"

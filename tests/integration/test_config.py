@@ -8,6 +8,7 @@ import subprocess
 from pathlib import Path
 
 import pytest
+from conftest import BENCH_TOML, FrameFactory, squash, subprocess_env
 from typer.testing import CliRunner
 
 from railcal.cli.app import app
@@ -18,8 +19,6 @@ from railcal.daemon.preflight import preflight
 from railcal.errors import ConfigError
 from railcal.scenario import load_scenario
 from railcal.sim.demo import EXHAUST_O2_CONCENTRATION, config_for_scenario
-
-from conftest import BENCH_TOML, FrameFactory, subprocess_env, squash
 
 BASE = BENCH_TOML.read_text()
 

@@ -22,6 +22,7 @@ from pathlib import Path
 import can
 import numpy as np
 import pytest
+from conftest import ECU_SPEED, daemon_config, subprocess_env
 from typer.testing import CliRunner
 
 from railcal.cli.app import app
@@ -30,8 +31,6 @@ from railcal.daemon.service import Daemon
 from railcal.diag.records import COLUMNS, read_record
 from railcal.scenario import load_scenario
 from railcal.sim.ecu import EcuSimulator
-
-from conftest import ECU_SPEED, daemon_config, subprocess_env
 
 PNG = b"\x89PNG\r\n\x1a\n"
 runner = CliRunner()

@@ -11,14 +11,21 @@ import time
 
 import can
 import pytest
+from conftest import (
+    ECU_PREFIXES,
+    ECU_SPEED,
+    Capture,
+    FrameFactory,
+    daemon_config,
+    running_daemon,
+    subprocess_env,
+    wait_until,
+)
 
 from railcal.codec.e2e import E2EChecker, E2EStatus, layout_from_message, read_counter
 from railcal.daemon.service import Daemon
 from railcal.daemon.state import StateStore
 from railcal.sim.ecu import THETA_FALLBACK_TIMEOUT, THETA_RAILCAL, EcuSimulator
-
-from conftest import (ECU_PREFIXES, ECU_SPEED, Capture, FrameFactory, daemon_config, running_daemon, subprocess_env,
-                      wait_until)
 
 THETA_ID, STATUS_ID = 0x3A0, 0x3A1
 

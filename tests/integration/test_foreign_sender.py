@@ -7,12 +7,11 @@ import threading
 
 import can
 import pytest
-
-from railcal.codec.status import Fault, Freeze, StatusCodec
-from railcal.codec.dbcload import DbcSet
-from railcal.sim.ecu import EcuSimulator, bench_dbc_path
-
 from conftest import ECU_SPEED, FrameFactory, daemon_config, running_daemon, wait_until
+
+from railcal.codec.dbcload import DbcSet
+from railcal.codec.status import Fault, Freeze, StatusCodec
+from railcal.sim.ecu import EcuSimulator, bench_dbc_path
 
 
 def forged_theta(bench_db) -> can.Message:
@@ -25,7 +24,6 @@ def test_a_foreign_rc_theta_freezes_learning_and_is_reported(scenario, bench_db,
     cfg = daemon_config(scenario, tmp_path / "state", channel)
     cfg = cfg.model_copy(update={"output": cfg.output.model_copy(update={"on_foreign_sender": mode})})
     status = StatusCodec(DbcSet.load([bench_dbc_path()]), "RC_Status", "RC_Status2")
-    stop = threading.Event()
     with running_daemon(cfg) as daemon:
         with can.Bus(interface="virtual", channel=channel) as ecu_bus, \
                 can.Bus(interface="virtual", channel=channel) as intruder, \

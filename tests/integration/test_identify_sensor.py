@@ -8,12 +8,11 @@ import subprocess
 import sys
 
 import can
+from conftest import ECU_SPEED, ROOT, daemon_config, running_daemon, subprocess_env, wait_until
 
 from railcal.config import RecordSection
 from railcal.scenario import load_scenario
 from railcal.sim.ecu import EcuSimulator
-
-from conftest import ECU_SPEED, ROOT, daemon_config, running_daemon, subprocess_env, wait_until
 
 
 def railcal(*args: str) -> subprocess.CompletedProcess:

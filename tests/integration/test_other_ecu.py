@@ -12,6 +12,7 @@ from pathlib import Path
 import can
 import cantools
 import pytest
+from conftest import OTHER_DBC, running_daemon, subprocess_env
 from typer.testing import CliRunner
 
 from railcal.cli.app import app
@@ -19,8 +20,6 @@ from railcal.codec.dbcload import J1939_PGN_MASK
 from railcal.codec.inputs import InputCodec
 from railcal.config import load_config
 from railcal.numerics.constants import AFR_ST, LAMBDA_S
-
-from conftest import OTHER_DBC, running_daemon, subprocess_env
 
 COMMON = """\
 dbc = ["builtin:railcal.dbc", "{dbc}"]

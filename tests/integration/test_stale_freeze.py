@@ -8,12 +8,12 @@ from __future__ import annotations
 
 import math
 
+from conftest import FrameFactory, daemon_config
+
 from railcal.codec.inputs import InputCodec
 from railcal.daemon.assembler import CycleAssembler
 from railcal.daemon.guard import Freeze
 from railcal.daemon.learner import CycleResult, Learner
-
-from conftest import FrameFactory, daemon_config
 
 CYCLE_S = 0.1  # 1200 rpm
 

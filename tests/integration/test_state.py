@@ -12,8 +12,17 @@ import threading
 import pytest
 
 from railcal.daemon.state import (
-    DTHETA_RANGE, OFFSET_LIMIT, SLOTS, LearnedState, StateIdentity, StateStore, decode_state, encode_state, newest,
-    read_generations, set_aside_files,
+    DTHETA_RANGE,
+    OFFSET_LIMIT,
+    SLOTS,
+    LearnedState,
+    StateIdentity,
+    StateStore,
+    decode_state,
+    encode_state,
+    newest,
+    read_generations,
+    set_aside_files,
 )
 from railcal.errors import RailcalError, StateError
 

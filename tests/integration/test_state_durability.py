@@ -33,7 +33,7 @@ def test_kill9_during_state_writes_50_times(tmp_path):
     rng = np.random.default_rng(7)
     store = StateStore(tmp_path)
     last_seq = 0
-    for i in range(50):
+    for _ in range(50):
         p = subprocess.Popen([sys.executable, "-c", WRITER, str(tmp_path)], stdout=subprocess.PIPE, text=True)
         assert p.stdout.readline().strip() == "ready"
         time.sleep(float(rng.uniform(0.0, 0.05)))

@@ -18,7 +18,15 @@ from railcal.codec.dbcload import DbcSet
 from railcal.codec.routes import build_route
 from railcal.config import load_config
 from railcal.daemon.state import (
-    LOCK_FILE, SLOTS, LearnedState, StateIdentity, StateStore, decode_state, read_set_aside, restorable, set_aside_files,
+    LOCK_FILE,
+    SLOTS,
+    LearnedState,
+    StateIdentity,
+    StateStore,
+    decode_state,
+    read_set_aside,
+    restorable,
+    set_aside_files,
 )
 from railcal.errors import StateError
 

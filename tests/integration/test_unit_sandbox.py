@@ -104,7 +104,7 @@ class NotifySocket:
         while not self._stop.is_set():
             try:
                 self.messages.extend(self.sock.recv(4096).decode().splitlines())
-            except socket.timeout:
+            except TimeoutError:
                 continue
 
     def close(self) -> None:

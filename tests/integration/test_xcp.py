@@ -9,13 +9,12 @@ import threading
 from pathlib import Path
 
 import pytest
-
 from conftest import Capture, subprocess_env, wait_until
+
 from railcal.sim.xcp_slave import RESOURCE_CALPAG, XcpSlave
 from railcal.xcp.a2l import A2l
 from railcal.xcp.busload import frame_bits
-from railcal.xcp.errors import (A2lValueError, XcpLockedError, XcpNegativeResponse, XcpNotConnectedError,
-                                XcpTimeoutError)
+from railcal.xcp.errors import A2lValueError, XcpLockedError, XcpNegativeResponse, XcpNotConnectedError, XcpTimeoutError
 from railcal.xcp.master import XcpMaster
 
 ROOT = Path(__file__).resolve().parents[2]

@@ -24,9 +24,9 @@ from pathlib import Path
 import can
 import numpy as np
 import pytest
+from conftest import ECU_SPEED, Capture, daemon_config, running_daemon, wait_until
 from pydantic import model_validator
 
-from conftest import ECU_SPEED, Capture, daemon_config, running_daemon, wait_until
 from railcal.codec.status import Fault, Freeze
 from railcal.config import CellsSection, DaemonConfig, InputSpec, OutputSection, load_config
 from railcal.daemon.chain import InputChain
@@ -70,7 +70,7 @@ else:
         """railcal.config.InputSpec as the integration makes it: XcpInputSpec's keys, input_source's rule."""
 
         @model_validator(mode="after")
-        def _source(self) -> "XcpMappedInputSpec":
+        def _source(self) -> XcpMappedInputSpec:
             input_source(self)
             return self
 
@@ -159,7 +159,7 @@ def test_value_written_each_cycle_and_the_ecu_applies_it(a2l, channel, slave, xc
         for k in range(30):
             theta = 0.95 + 0.01 * k
             assert route.deliver(theta, 0, True, k, no_frames)
-            assert wait_until(lambda: slave.read_theta() == c.quantize(theta), 5), (k, slave.read_theta())
+            assert wait_until(lambda theta=theta: slave.read_theta() == c.quantize(theta), 5), (k, slave.read_theta())
         assert wait_until(lambda: route.writes == 30, 5)
         assert route.readback_mismatches == 0 and not route.errors and route.refused == 0
         assert route.last_readback[0] == c.quantize(0.95 + 0.29)
@@ -186,7 +186,7 @@ def test_cycle_reference_written_after_theta_for_a_lockstep_ecu(test_a2l, channe
         assert connected(route)
         for k in (1, 2, 255, 256, 300):
             route.deliver(1.0 + 0.001 * (k % 100), 0, True, k, no_frames)
-            assert wait_until(lambda: slave.read_characteristic("Test_CycleRef") == k % 256, 5)
+            assert wait_until(lambda k=k: slave.read_characteristic("Test_CycleRef") == k % 256, 5)
             assert slave.read_theta() == c.quantize(1.0 + 0.001 * (k % 100))  # theta landed first
         route.deliver(1.05, 0, True, None, no_frames)  # no cycle reference (a periodic repeat): theta only
         assert wait_until(lambda: slave.read_theta() == c.quantize(1.05), 5)
@@ -208,7 +208,7 @@ def test_map_cell_follows_the_operating_point(a2l, channel, slave):
             theta = 0.9 + 0.02 * k
             route.deliver(theta, cell, True, k, no_frames)
             written[cell] = c.quantize(theta)
-            assert wait_until(lambda: slave.read_theta(cell) == written[cell], 5)
+            assert wait_until(lambda cell=cell: slave.read_theta(cell) == written[cell], 5)
         assert [slave.read_theta(k) for k in range(16)] == [written.get(k, 1.0) for k in range(16)]
         assert route.freeze_bits() == 0 and route.last_readback_cell == cell_index(MAP_CELLS.speed_edges_rpm,
                                                                                   MAP_CELLS.fuel_edges_mg, 1500, 15)
@@ -258,7 +258,7 @@ def test_readback_mismatch_freezes_with_its_fault(test_a2l, channel, xcp_log):
             good = route.writes
             for _ in range(3):  # the ECU task stopped: three writes read back right clear it
                 route.deliver(1.1, 0, True, None, no_frames)
-                assert wait_until(lambda: route.writes > good, 5)
+                assert wait_until(lambda good=good: route.writes > good, 5)
                 good = route.writes
             assert route.freeze_bits() == 0 and route.fault_bits() == 0
             assert route.readback_mismatches == mismatches
@@ -443,7 +443,7 @@ def test_listeners_decode_theta_from_the_read_back(a2l, channel, slave):
             route.session.master.read_measurement("Eng_Speed")  # an upload of something else
             for cell, theta in plan:
                 route.deliver(theta, cell, True, None, no_frames)
-                assert wait_until(lambda: slave.read_theta(cell) == c.quantize(theta), 5)
+                assert wait_until(lambda cell=cell, theta=theta: slave.read_theta(cell) == c.quantize(theta), 5)
         frames = []
         while (m := bus.recv(timeout=0.2)) is not None:
             frames.append(m)
@@ -632,7 +632,8 @@ def test_wall_time_per_write_and_read_back(a2l, channel, slave):
             t0 = time.perf_counter()
             route.deliver(theta, k % 16, True, k, no_frames)
             deliver_s.append(time.perf_counter() - t0)
-            assert wait_until(lambda: slave.read_theta(k % 16) == c.quantize(theta), 5, poll=0.0005)
+            assert wait_until(lambda k=k, theta=theta: slave.read_theta(k % 16) == c.quantize(theta), 5,
+                              poll=0.0005)
         assert wait_until(lambda: route.writes == 300, 5)  # the last read-back answered
         writes = list(route.write_times_s)
         # 6000 rpm: one theta per 20 ms cycle, for 3 s; the latest per cell is written, none waits behind

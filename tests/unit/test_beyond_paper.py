@@ -11,7 +11,7 @@ from railcal.sim.metrics import ensemble_figures
 from railcal.sim.offline import design_for_point, ensemble_summary, run_summary, simulate_full, summarise
 
 
-def noisy_case1(**learning) -> "Scenario":
+def noisy_case1(**learning) -> Scenario:
     """Paper case 1 with O2 sensor noise 0.001 (and the gains design told about it), as
     ``railcal simulate --o2-noise 0.001 [--gains auto]``."""
     return load_scenario("paper-case1").updated(lambda_sensor={"noise_sigma": 0.001},

@@ -65,7 +65,7 @@ def test_same_bytes_as_cantools_strict(message, data):
 def test_out_of_range_theta_is_refused_like_cantools(bad):
     m = BENCH.get_message_by_name("RC_Theta")
     vals = {s.name: 0 for s in m.signals} | {"Theta": bad}
-    with pytest.raises(Exception):
+    with pytest.raises((ValueError, OverflowError, cantools.database.EncodeError)):  # nan, +-inf, range
         m.encode(vals, scaling=True, strict=True)
     with pytest.raises(EncodeRangeError, match="Theta"):
         FastPacker.build(m).pack(vals)

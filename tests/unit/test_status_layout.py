@@ -8,8 +8,19 @@ import can
 import pytest
 
 from railcal.codec.dbcload import DbcSet
-from railcal.codec.status import (DOC_BEGIN, DOC_END, FAULT_TABLE, FREEZE_TABLE, Fault, Freeze, StatusCodec,
-                                  StatusValues, describe_faults, describe_freeze, markdown_bit_table)
+from railcal.codec.status import (
+    DOC_BEGIN,
+    DOC_END,
+    FAULT_TABLE,
+    FREEZE_TABLE,
+    Fault,
+    Freeze,
+    StatusCodec,
+    StatusValues,
+    describe_faults,
+    describe_freeze,
+    markdown_bit_table,
+)
 from railcal.sim.ecu import bench_dbc_path
 
 DOC = Path(__file__).resolve().parents[2] / "docs" / "bench-interface.md"

@@ -171,7 +171,7 @@ def test_row_dir_fix_axes_and_refusals(tmp_path):
             a.characteristic("StdCurve")
         assert "StdCurve" in str(e.value)
         with pytest.raises(A2lNotFoundError):
-            a.can  # no IF_DATA XCP
+            _ = a.can  # no IF_DATA XCP
 
 
 def test_edges_from_breakpoints():

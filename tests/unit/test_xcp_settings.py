@@ -12,8 +12,18 @@ from railcal.config import CellsSection, InputSpec
 from railcal.errors import ConfigError
 from railcal.settings import Strict, load_toml_model
 from railcal.xcp.a2l import A2l
-from railcal.xcp.settings import (LibrarySeedKey, SeedKeySection, XcpInputSpec, XcpSection, a2l_path,
-                                  check_xcp_config, expected_edges, input_source, load_a2l, load_seed_key)
+from railcal.xcp.settings import (
+    LibrarySeedKey,
+    SeedKeySection,
+    XcpInputSpec,
+    XcpSection,
+    a2l_path,
+    check_xcp_config,
+    expected_edges,
+    input_source,
+    load_a2l,
+    load_seed_key,
+)
 from railcal.xcp.source import xcp_inputs
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -56,7 +66,7 @@ else:
         """railcal.config.InputSpec as the integration makes it: XcpInputSpec's keys, input_source's rule."""
 
         @model_validator(mode="after")
-        def _source(self) -> "XcpMappedInputSpec":
+        def _source(self) -> XcpMappedInputSpec:
             input_source(self)
             return self
 

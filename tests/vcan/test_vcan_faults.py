@@ -5,23 +5,22 @@ the lambda message stopping and resuming, and a flood of unrelated traffic at fu
 from __future__ import annotations
 
 import json
-import tempfile
-from pathlib import Path
 import re
 import shutil
 import signal
 import subprocess
+import tempfile
 import time
+from pathlib import Path
 
 import pytest
-
 from test_vcan_integration import SPEED, Proc, daemon, ecu_sim, read_csv, tail, write_config
 
 pytestmark = pytest.mark.vcan
 
 
 def stopped_fields(text: str) -> dict[str, str]:
-    line = [l for l in text.splitlines() if "event=stopped" in l][-1]
+    line = [ln for ln in text.splitlines() if "event=stopped" in ln][-1]
     return dict(re.findall(r"(\w+)=(\S+)", line))
 
 
@@ -61,9 +60,9 @@ def test_unrelated_flood_at_full_rate_loses_no_relevant_frame(tmp_path):
     cfg = write_config(shared)
     d = daemon(cfg, shared, unprivileged=True)
     status = Path(f"/proc/{d.p.pid}/status").read_text()
-    uid_line = next(l for l in status.splitlines() if l.startswith("Uid:"))
+    uid_line = next(ln for ln in status.splitlines() if ln.startswith("Uid:"))
     assert uid_line.split()[1] != "0", uid_line
-    assert next(l for l in status.splitlines() if l.startswith("CapEff:")).split()[1] == "0000000000000000"
+    assert next(ln for ln in status.splitlines() if ln.startswith("CapEff:")).split()[1] == "0000000000000000"
     # Unrelated traffic at the full rate of a 1 Mbit/s bus with random 29-bit IDs: bursts of 24
     # frames every 2 ms, 8,100 frames/s measured here (under emulation a 2 ms sleep lasts ~2.9 ms;
     # one sleep per frame, -g 0.125, caps cangen near 1,500 frames/s). The rate really reached is

@@ -8,9 +8,8 @@ emulated machine; gains (-4.5, 0) shorten the run (criterion holds, SPEC 9 "bala
 from __future__ import annotations
 
 import csv
-import shutil
 import json
-import os
+import shutil
 import signal
 import subprocess
 import time
@@ -156,7 +155,7 @@ def test_closed_loop_converges_candump_status_monitor(tmp_path, candump):
     assert frames[-1][1]["Theta"] > 1.05
     # the daemon sent nothing but its three IDs (RC_Theta, RC_Status, RC_Status2)
     ecu_ids = {m.frame_id for m in DB.messages if m.senders and m.senders[0] != "RAILCAL"}
-    sent_by_others = {int(l.split()[2].split("#")[0], 16) for l in lines} - ecu_ids
+    sent_by_others = {int(ln.split()[2].split("#")[0], 16) for ln in lines} - ecu_ids
     assert sent_by_others <= {0x3A0, 0x3A1, 0x3A2}
     log = d.text()
     assert "bus open" in log and "interface=socketcan" in log and "stopped" in log

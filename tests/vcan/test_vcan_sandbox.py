@@ -144,12 +144,12 @@ def test_two_instances_on_vcan0_and_vcan1_converge_without_cross_talk(tmp_path, 
         args = sandbox_args(tmp_path / f"state-{ch}", ch, str(RAILCAL), "run", "--config", str(etc / f"{ch}.toml"),
                             expose=[etc])
         daemons[ch] = Proc(args, tmp_path / f"daemon-{ch}.log")
-    for ch, d in daemons.items():
-        assert wait_for(lambda: "bus open" in d.text() or d.p.poll() is not None, 180), d.text()
+    for d in daemons.values():
+        assert wait_for(lambda d=d: "bus open" in d.text() or d.p.poll() is not None, 180), d.text()
         assert d.p.poll() is None, d.text()
     ecus = {"vcan0": ecu(tmp_path, "vcan0", "paper-case1", 600),
             "vcan1": ecu(tmp_path, "vcan1", str(lean_scenario(tmp_path)), 600)}
-    for ch, e in ecus.items():
+    for e in ecus.values():
         assert e.p.wait(900) == 0, e.text()
     codes = {}
     for ch, d in daemons.items():

@@ -22,10 +22,9 @@ import time
 from pathlib import Path
 
 import pytest
+from test_vcan_integration import ecu_sim, tail, wait_for, write_config
 
 from railcal.daemon.state import SLOTS, decode_state
-
-from test_vcan_integration import ecu_sim, tail, wait_for, write_config
 
 pytestmark = pytest.mark.vcan
 
