@@ -22,10 +22,10 @@ import os
 import sys
 import tomllib
 import traceback
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Annotated, Any, NoReturn
+from typing import Annotated, Any, Literal, NoReturn, ParamSpec, TypeVar
 
 import typer
 from rich.console import Console, ConsoleDimensions
@@ -90,7 +90,7 @@ def warn(message: str) -> None:
     typer.echo(f"warning: {message}", err=True)
 
 
-def parse_gains(text: str | None, option: str = "--gains") -> tuple[float, float] | None | str:
+def parse_gains(text: str | None, option: str = "--gains") -> tuple[float, float] | None | Literal["auto"]:
     """``"L,K"`` -> (L, K); ``"auto"`` is returned as is. Errors name ``option``."""
     if text is None:
         return None
@@ -300,7 +300,11 @@ def _check_finite(kwargs: dict) -> None:
                        for k in bad))
 
 
-def boundary(func):
+P = ParamSpec("P")
+R = TypeVar("R")
+
+
+def boundary(func: Callable[P, R]) -> Callable[P, R]:
     """The error boundary of a command: no exception leaves it as a traceback.
 
     Exits (``typer.Exit``) and typer's usage errors pass; everything else becomes one
@@ -311,7 +315,7 @@ def boundary(func):
         return func
 
     @functools.wraps(func)
-    def wrapper(*args, **kwargs):
+    def wrapper(*args: P.args, **kwargs: P.kwargs) -> R:
         try:
             _check_finite(kwargs)
             return func(*args, **kwargs)
@@ -323,7 +327,7 @@ def boundary(func):
                 traceback.print_exception(exc, file=sys.stderr)
             fail(message, code)
 
-    wrapper.railcal_boundary = True  # type: ignore[attr-defined]
+    wrapper.railcal_boundary = True  # type: ignore[attr-defined]  # a marker attribute on a function object
     return wrapper
 
 

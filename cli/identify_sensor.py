@@ -72,14 +72,14 @@ def command(
                                        max_delay=max_delay, max_lag_s=max_lag, period=period)
     except RecordingError as exc:
         raise RecordingError(f"{recording}: {exc}") from None
+    sug = {"model.sensor_delay_cycles": max(fit.delay_cycles, 0), "model.sensor_lag_s": fit.lag_s,
+           "learning.lead": max(1, 1 + actuation + fit.delay_cycles)}
     result = {
         "recording": str(recording), "producer": producer, "delay_cycles": fit.delay_cycles, "lag_s": fit.lag_s,
         "gain": fit.gain, "offset": fit.offset, "r2": fit.r2, "steps": fit.steps, "cycles_used": fit.cycles_used,
         "cycle_s": fit.cycle_s, "by_delay": fit.by_delay, "good": fit.r2 >= MIN_R2,
-        "suggested": {"model.sensor_delay_cycles": max(fit.delay_cycles, 0), "model.sensor_lag_s": fit.lag_s,
-                      "learning.lead": max(1, 1 + actuation + fit.delay_cycles)},
+        "suggested": sug,
     }
-    sug = result["suggested"]
     save_json(json_file, result)
     if json_flag:
         print_json(result)

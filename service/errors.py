@@ -15,10 +15,10 @@ class ModelInputError(RailcalError, ValueError):
     """A numerics input is physically impossible or outside the model's validity.
 
     :ivar quantity: name of the offending quantity (e.g. ``"p_i"``), so diagnostics can count it.
-    :ivar value: the value that was rejected.
+    :ivar value: the value that was rejected (a tuple when a pair is rejected together).
     """
 
-    def __init__(self, quantity: str, value: float, reason: str) -> None:
+    def __init__(self, quantity: str, value: float | tuple[float, ...], reason: str) -> None:
         self.quantity = quantity
         self.value = value
         self.reason = reason

@@ -35,7 +35,7 @@ from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import IO
+from typing import IO, Literal, overload
 
 __all__ = ["StagedOutputs", "atomic_open", "atomic_path", "atomic_write_bytes", "atomic_write_text",
            "temp_suffix"]
@@ -269,13 +269,17 @@ class StagedOutputs:
     def __enter__(self) -> StagedOutputs:
         return self
 
-    def __exit__(self, exc_type, exc, tb) -> bool:
+    def __exit__(self, exc_type, exc, tb) -> Literal[False]:
         if exc_type is None:
             self.commit()
             return False
         self.discard()
         return False
 
+    @overload
+    def path(self, target: str | Path) -> Path: ...
+    @overload
+    def path(self, target: None) -> None: ...
     def path(self, target: str | Path | None) -> Path | None:
         """The temporary path standing for ``target`` (None for None); the caller writes it."""
         if target is None:

@@ -68,7 +68,7 @@ _COUNTER_MODULO = COUNTER_MAX + 1
 DATA_ID_ATTRIBUTE = "E2EDataID"
 
 
-class Crc8E2EP1(Crc8Base):
+class Crc8E2EP1(Crc8Base):  # type: ignore[misc]  # crccheck ships no types: its base class is Any
     """CRC-8 as used by E2E Profile 1: poly 0x1D, init 0x00, xorout 0x00.
 
     Same parameters as the catalogue entry CRC-8/GSM-A (check value 0x37 for
@@ -104,7 +104,7 @@ def crc8_e2e_p1(data_id: int, data: bytes | bytearray | Iterable[int]) -> int:
 
 # Byte-wise lookup table built from crccheck's own definition (CRC-8 without reflection, init 0,
 # xorout 0: the register after one byte b from 0 is calc([b])); ~15x faster than bitwise, same result.
-_TABLE = tuple(Crc8E2EP1.calc(bytes((b,))) for b in range(256))
+_TABLE: tuple[int, ...] = tuple(Crc8E2EP1.calc(bytes((b,))) for b in range(256))
 
 
 @dataclass(frozen=True, slots=True)

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import math
 import random
+from collections.abc import Callable
+from typing import cast
 
 import can
 from cantools.database.can import Message
@@ -11,8 +13,21 @@ from cantools.database.can import Message
 from railcal.codec.e2e import E2ELayout, E2EProtector, layout_from_message
 
 
+def decode_numbers(message: Message, data: bytes) -> dict[str, float]:
+    """``message.decode(data, decode_choices=False)`` typed as what it returns for a message that is
+    not a container: signal name -> number (without ``decode_choices`` no value-table names).
+
+    :raises cantools.database.DecodeError: the data do not decode.
+    """
+    return cast("dict[str, float]", message.decode(data, decode_choices=False))
+
+
 class EncodeRangeError(ValueError):
     """A value outside its signal's physical or raw range (what cantools' strict encode refuses)."""
+
+
+_Field = tuple[str, Callable[[float], int], float, float, int, int, int, int, bool, frozenset[int]]
+"""name, scaled-to-raw, physical min/max, raw min/max, bit mask, shift, little-endian, value-table raws"""
 
 
 class FastPacker:
@@ -25,7 +40,7 @@ class FastPacker:
     def __init__(self, message: Message) -> None:
         n = message.length
         self.length = n
-        self.fields = []
+        self.fields: list[_Field] = []
         for sig in message.signals:
             tol = abs(sig.conversion.scale) * 1e-6  # cantools' own tolerance on the physical range
             lo = sig.minimum - tol if sig.minimum is not None else -math.inf
@@ -38,10 +53,12 @@ class FastPacker:
                 lsb_seq = 8 * (sig.start // 8) + (7 - sig.start % 8) + sig.length - 1
                 shift, le = 8 * n - 1 - lsb_seq, False
             choices = frozenset(sig.conversion.choices or ())  # raw values of the value table: no range check
-            self.fields.append((sig.name, sig.conversion.numeric_scaled_to_raw, lo, hi, raw_lo, raw_hi,
+            # integer-coded signals only (build() refuses float ones): cantools' conversion rounds to int
+            to_raw = cast(Callable[[float], int], sig.conversion.numeric_scaled_to_raw)
+            self.fields.append((sig.name, to_raw, lo, hi, raw_lo, raw_hi,
                                 (1 << sig.length) - 1, shift, le, choices))
 
-    def pack(self, values: dict) -> bytes:
+    def pack(self, values: dict[str, float]) -> bytes:
         le = be = 0
         for name, to_raw, lo, hi, raw_lo, raw_hi, mask, shift, is_le, choices in self.fields:
             v = values[name]
@@ -124,7 +141,7 @@ class FrameEncoder:
         if not self._names.issuperset(values):  # as cantools' strict encode: no unknown signal
             raise EncodeRangeError(f"{self.message.name} has no signal "
                                    f"{', '.join(sorted(set(values) - self._names))}")
-        data = dict(self._defaults)
+        data: dict[str, float] = dict(self._defaults)
         data.update(values)
         if self.packer is not None:
             payload = bytearray(self.packer.pack(data))

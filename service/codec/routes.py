@@ -17,14 +17,19 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import can
+from can.typechecking import CanFilter
 from cantools.database.can import Message
 
 from railcal.codec.dbcload import J1939_PGN_MASK, DbcSet
 from railcal.codec.e2e import compute_crc, layout_from_message
-from railcal.codec.outputs import FrameEncoder
+from railcal.codec.outputs import FrameEncoder, decode_numbers
 from railcal.errors import ConfigError
+
+if TYPE_CHECKING:  # typing only: at run time the codec does not import the configuration
+    from railcal.config import OutputSection
 
 
 @dataclass
@@ -66,11 +71,15 @@ class OutputRoute:
         """A frame of this route, decoded and checked (length, CRC); None for any other frame."""
         raise NotImplementedError
 
+    def matches(self, msg: can.Message) -> bool:
+        """Is this frame one of this route's? (Here: its ID is one of :meth:`sent_ids`.)"""
+        return (msg.arbitration_id, msg.is_extended_id) in self.sent_ids()
+
     def sent_ids(self) -> set[tuple[int, bool]]:
         """(arbitration ID, extended) of the frames this route sends."""
         return set()
 
-    def receive_filters(self) -> list[dict]:
+    def receive_filters(self) -> list[CanFilter]:
         """python-can ``can_filters`` matching this route's frames (for the ECU side and listeners)."""
         return [{"can_id": fid, "can_mask": 0x1FFFFFFF if ext else 0x7FF, "extended": ext}
                 for fid, ext in sorted(self.sent_ids())]
@@ -212,7 +221,7 @@ class MessageRoute(OutputRoute):
         if self._layout is not None and compute_crc(self._layout, data) != data[self._layout.crc_byte]:
             return None
         try:
-            v = self.message.decode(data, decode_choices=False)
+            v = decode_numbers(self.message, data)
         except Exception:  # noqa: BLE001 - cantools DecodeError and friends: not a valid frame
             return None
         cell = v.get(self.cell_signal) if self.cell_signal else None
@@ -228,7 +237,7 @@ def pgn_of(frame_id: int) -> int:
     return frame_id & J1939_PGN_MASK
 
 
-def build_route(output, dbcs: DbcSet, bounds: tuple[float, float]) -> OutputRoute:
+def build_route(output: OutputSection, dbcs: DbcSet, bounds: tuple[float, float]) -> OutputRoute:
     """The route ``[output]`` describes (``route = "bench"`` or ``"ecu-message"``).
 
     :raises ConfigError: naming the key (``output.theta_message``, ``output.theta_signal``, ...).

@@ -12,13 +12,14 @@ from __future__ import annotations
 import enum
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import can
 from cantools.database.can import Message
 
 from railcal.codec.dbcload import DbcSet
 from railcal.codec.e2e import compute_crc, layout_from_message
-from railcal.codec.outputs import FrameEncoder
+from railcal.codec.outputs import FrameEncoder, decode_numbers
 from railcal.errors import ConfigError
 
 LAYOUT_VERSION = 1
@@ -174,7 +175,7 @@ class StatusReport:
     def faults(self) -> list[str]:
         return describe_faults(self.fault_bits)
 
-    def as_dict(self) -> dict:
+    def as_dict(self) -> dict[str, Any]:
         return {"learn_state": self.learn_state, "freeze_reason": self.freeze_reason, "freeze": self.freeze,
                 "fault_bits": self.fault_bits, "faults": self.faults, "iteration": self.iteration,
                 "last_error": self.last_error, "on_time_share": self.on_time_share,
@@ -188,14 +189,14 @@ class _Checked:
         self.message = message
         self.layout = layout_from_message(message, data_id=data_id) if message.frame_id <= 0xFFFF else None
 
-    def decode(self, msg: can.Message) -> dict | None:
+    def decode(self, msg: can.Message) -> dict[str, float] | None:
         data = bytes(msg.data)
         if len(data) != self.message.length:
             return None
         if self.layout is not None and compute_crc(self.layout, data) != data[self.layout.crc_byte]:
             return None
         try:
-            return self.message.decode(data, decode_choices=False)
+            return decode_numbers(self.message, data)
         except Exception:  # noqa: BLE001 - cantools DecodeError and friends: not a valid frame
             return None
 
@@ -284,9 +285,9 @@ class StatusCodec:
             code = int(v.get("LearnState", -1))
             freeze, faults = int(v.get("FreezeReason", 0)), int(v.get("FaultBits", 0))
             wide = r is not None and r.wide and t - r.time < 1.0
-            if wide:
-                freeze |= r.freeze_reason & 0xFF00  # type: ignore[union-attr]
-                faults |= r.fault_bits & 0xFF00  # type: ignore[union-attr]
+            if r is not None and wide:
+                freeze |= r.freeze_reason & 0xFF00
+                faults |= r.fault_bits & 0xFF00
             self.report = StatusReport(LEARN_STATES.get(code, f"code_{code}"), freeze, faults,
                                        int(v.get("Iteration", 0)), float(v.get("LastError", math.nan)), t, wide,
                                        r.on_time_share if r is not None else None)

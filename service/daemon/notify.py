@@ -5,16 +5,17 @@ from __future__ import annotations
 import os
 import socket
 import time
+from collections.abc import Mapping
 
 
 class Notifier:
     """READY/STATUS/WATCHDOG/STOPPING messages; a no-op when not started by systemd."""
 
-    def __init__(self, env: dict[str, str] | None = None) -> None:
+    def __init__(self, env: Mapping[str, str] | None = None) -> None:
         env = os.environ if env is None else env
         addr = env.get("NOTIFY_SOCKET")
         self._sock: socket.socket | None = None
-        self._addr: str | None = None
+        self._addr = ""
         if addr:
             if addr.startswith("@"):
                 addr = "\0" + addr[1:]  # abstract namespace
@@ -35,7 +36,7 @@ class Notifier:
         if self._sock is None:
             return
         try:
-            self._sock.sendto(text.encode(), self._addr)  # type: ignore[arg-type]
+            self._sock.sendto(text.encode(), self._addr)
         except OSError:
             return  # systemd gone or socket full: the service keeps running
         self.sent.append(text)

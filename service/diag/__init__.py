@@ -99,6 +99,7 @@ class DaemonFrames:
             from railcal.xcp.route import XcpRoute
             from railcal.xcp.settings import load_a2l
 
+            assert out.xcp is not None  # DaemonConfig's validator requires [output.xcp] for this route
             route: OutputRoute = XcpRoute(load_a2l(out.xcp, base_dir), out.xcp, (lc.theta_min, lc.theta_max))
         else:
             route = build_route(out, dbcs, (lc.theta_min, lc.theta_max))

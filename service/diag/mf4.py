@@ -24,15 +24,19 @@ import os
 import queue
 import threading
 import time
+from collections.abc import Sequence
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import can
 from can.io.mf4 import MF4Writer
 from can.util import channel2int
 
 from railcal.errors import ConfigError
+
+if TYPE_CHECKING:
+    import numpy as np
 
 log = logging.getLogger("railcal.record")
 
@@ -84,9 +88,11 @@ class BatchedMF4Writer(MF4Writer):
         self._pending: dict[int, tuple[list, list]] = {}
         self._queued = 0
         self._extend = self._mdf.extend
-        self._mdf.extend = self._collect  # MF4Writer's per-frame extend lands here
+        # MF4Writer's per-frame extend lands here: an instance attribute shadowing MDF's method on
+        # purpose, which mypy reports for any assignment to a method.
+        self._mdf.extend = self._collect  # type: ignore[method-assign]
 
-    def _collect(self, index: int, signals: list) -> None:
+    def _collect(self, index: int, signals: Sequence[tuple[np.ndarray, np.ndarray | None]]) -> None:
         (ts, _), (record, _) = signals
         times, records = self._pending.setdefault(index, ([], []))
         times.append(ts)
@@ -201,8 +207,9 @@ class SegmentedMF4Log:
         ts = msg.timestamp
         with self._lock:
             w = self._writer
-            if w is not None and (ts - self._first_ts >= self.segment_s  # type: ignore[operator]
-                                  or (self.max_bytes and w.frames % 1024 == 0 and w.file_size() >= self.max_bytes)):
+            if w is not None and self._first_ts is not None and (
+                    ts - self._first_ts >= self.segment_s
+                    or (self.max_bytes and w.frames % 1024 == 0 and w.file_size() >= self.max_bytes)):
                 self._rotate()
             if self._writer is None:
                 self._final, self._tmp = self._names(ts)

@@ -38,6 +38,7 @@ from pathlib import Path
 import can
 from can.util import channel2int
 
+from railcal.codec.routes import ThetaReport
 from railcal.config import DaemonConfig
 from railcal.daemon.assembler import CycleSample
 from railcal.daemon.chain import InputChain
@@ -114,7 +115,7 @@ class CycleRecorder:
         self.daemon = DaemonFrames.from_config(cfg, self.codec.dbcs)
         self._closed_rows: list[dict] = []
         self._pending: tuple[CycleResult | None, CycleSample] | None = None
-        self._theta_by_ref: dict[int, object] = {}
+        self._theta_by_ref: dict[int, ThetaReport] = {}
         self.cycles = 0
         self.t0: float | None = None
         """timestamp of the first frame: ``time_s`` counts from it"""

@@ -265,7 +265,7 @@ def parse_header(line: str) -> dict[str, str] | None:
     text = line.strip().lstrip("#").strip().rstrip(",").strip().strip('"')
     if not text.startswith(TAG):
         return None
-    return dict(m.groups() for m in re.finditer(r"(\w+)=([^;]*)", text))
+    return {m.group(1): m.group(2) for m in re.finditer(r"(\w+)=([^;]*)", text)}
 
 
 def _next_free(path: Path) -> Path:
@@ -449,8 +449,8 @@ def _write_mf4(path: Path, producer: str, start_epoch: float | None, cols: dict[
         samples = _mf4_array(col, cols[col.name])
         if samples is None:
             continue
-        kw = {"encoding": "utf-8"} if col.kind == "text" else {}
-        signals.append(Signal(samples, t, name=col.name, unit=col.unit, comment=col.doc, **kw))
+        signals.append(Signal(samples, t, name=col.name, unit=col.unit, comment=col.doc,
+                              encoding="utf-8" if col.kind == "text" else None))
     if signals:
         mdf.append(signals, comment=f"{TAG}: one sample per engine cycle ({producer})", acq_name="railcal")
     with open(path, "wb") as f:  # a file object: asammdf would otherwise rename a non-.mf4 path

@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from railcal.errors import RecordingError
+from railcal.errors import ModelInputError, RecordingError
 
 
 @dataclass
@@ -40,7 +40,7 @@ class SensorFit:
     cycles_used: int
     cycle_s: float
     """median cycle time, s"""
-    by_delay: list[dict] = field(default_factory=list)
+    by_delay: list[dict[str, float]] = field(default_factory=list)
     """best lag and R^2 for every delay tried (how clearly the delay stands out)"""
 
 
@@ -133,18 +133,21 @@ def identify_sensor_dynamics(predicted: np.ndarray, measured: np.ndarray, speed_
 
     def demean(v: np.ndarray) -> np.ndarray:
         """Remove the mean of every cycle phase (the projection on the per-phase offsets)."""
+        out: np.ndarray
         if v.ndim == 1:
-            return v - (np.bincount(phase, v) / np.bincount(phase))[phase]
+            out = v - (np.bincount(phase, v) / np.bincount(phase))[phase]
+            return out
         sums = np.zeros((int(phase.max()) + 1, v.shape[1]))
         np.add.at(sums, phase, v)
-        return v - (sums / np.bincount(phase)[:, None])[phase]
+        out = v - (sums / np.bincount(phase)[:, None])[phase]
+        return out
 
     mf = demean(m[fit])
     sst = float(np.sum(mf ** 2))
     if sst <= 0:
         raise RecordingError("the measured O2 does not change around the steps")
-    best = None
-    by_delay = []
+    best: tuple[float, int, float, float, float, float] | None = None
+    by_delay: list[dict[str, float]] = []
     for d in range(min(min_delay, 0), max_delay + 1):
         if d > 0:
             xd = np.concatenate([np.full(d, x[0]), x[: n - d]])
@@ -165,6 +168,8 @@ def identify_sensor_dynamics(predicted: np.ndarray, measured: np.ndarray, speed_
             g = float(cov[j] / var[j]) if var[j] > 0 else 0.0
             b = float(np.mean(m[fit] - g * y[:, j]))
             best = (float(sse[j]), d, float(taus[j]), g, b, r2)
+    if best is None:  # the range above was empty
+        raise ModelInputError("max_delay", max_delay, "must be >= min(min_delay, 0)")
     _, d, tau, g, b, r2 = best
     return SensorFit(delay_cycles=d, lag_s=tau, gain=g, offset=b, r2=r2, steps=steps,
                      cycles_used=int(fit.sum()), cycle_s=t_med, by_delay=by_delay)

@@ -19,10 +19,12 @@ import time
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
+from typing import Any
 
 import can
 import cantools
 import numpy as np
+from can.typechecking import CanFilter
 
 from railcal.codec.dbcload import DbcSet
 from railcal.codec.e2e import E2EChecker, E2EProtector, E2EStatus, layout_from_message
@@ -128,14 +130,16 @@ class EcuSimulator:
         self.lockstep_waits = 0
         self.lockstep_misses = 0
         self.inj_frac = injection_fraction
-        self.db = cantools.database.load_file(str(dbc_path or bench_dbc_path()), strict=True)
+        db = cantools.database.load_file(str(dbc_path or bench_dbc_path()), strict=True)
+        assert isinstance(db, cantools.database.can.Database)  # a .dbc file loads as a CAN database
+        self.db = db
         self.msgs = {n: self.db.get_message_by_name(n) for n in SENDS}
         self.mute = dict(mute or {})
         for name in self.mute:
             if name not in self.msgs:
                 raise ValueError(f"mute: unknown message {name!r} (known: {', '.join(SENDS)})")
-        self.protect = {n: E2EProtector(layout_from_message(m)) for n, m in self.msgs.items()
-                        if layout_from_message(m) is not None}
+        self.protect = {n: E2EProtector(layout) for n, m in self.msgs.items()
+                        if (layout := layout_from_message(m)) is not None}
         self.route = route or bench_route(dbc_path)
         tl = getattr(self.route, "_layout", None)
         self.theta_check = E2EChecker(tl, max_delta_counter=3) if tl else None
@@ -175,7 +179,7 @@ class EcuSimulator:
         self._bounds = np.cumsum([p.cycles for p in scn.points])
 
     @staticmethod
-    def receive_filters(route: OutputRoute | None = None, dbc_path: Path | None = None) -> list[dict]:
+    def receive_filters(route: OutputRoute | None = None, dbc_path: Path | None = None) -> list[CanFilter]:
         """python-can filters for what the ECU listens to: its theta route only (default: RC_Theta)."""
         return (route or bench_route(dbc_path)).receive_filters()
 
@@ -358,8 +362,9 @@ class EcuSimulator:
         """Run ``cycles`` engine cycles (None: until :meth:`stop`). ``progress(k)`` is called per cycle."""
         self.initialise()
         wall0 = time.monotonic()
-        # event queue in engine time: (t, order, kind, arg)
-        events: list[tuple[float, int, str, object]] = []
+        # event queue in engine time: (t, order, kind, arg); arg by kind: "frame" (name, period),
+        # "cycle" k, "inject" (k, t0, cycle_s, answers_before)
+        events: list[tuple[float, int, str, Any]] = []
         for i, name in enumerate(SENDS):
             period = (self.msgs[name].cycle_time or 100) / 1000.0
             heapq.heappush(events, (0.001 * i, 10 + i, "frame", (name, period)))
@@ -377,11 +382,11 @@ class EcuSimulator:
                 if msg is not None:
                     self._receive(msg, min((time.monotonic() - wall0) * self.speed, t))
             if kind == "frame":
-                name, period = arg  # type: ignore[misc]
+                name, period = arg
                 self.send(name)
                 heapq.heappush(events, (t + period, order, kind, arg))
             elif kind == "cycle":
-                k = int(arg)  # type: ignore[arg-type]
+                k = int(arg)
                 if cycles is not None and k >= cycles:
                     break
                 self.cycle = k
@@ -399,7 +404,7 @@ class EcuSimulator:
                 if progress is not None:
                     progress(k)
             elif kind == "inject":
-                k, t0, cycle_s, answers_before = arg  # type: ignore[misc]
+                k, t0, cycle_s, answers_before = arg
                 self._drain(t)  # behind schedule we did not wait: take what already arrived
                 if self.lockstep > 0 and self.record.theta_rx:
                     self._await_theta(k, t, answers_before)
