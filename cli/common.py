@@ -52,13 +52,15 @@ class PipeConsole(Console):
 
     @property
     def size(self) -> ConsoleDimensions:
-        dims = Console.size.fget(self)  # type: ignore[attr-defined]
+        dims = super().size
         if self._width is None and not self.is_terminal and "COLUMNS" not in self._environ:
             return ConsoleDimensions(PIPE_WIDTH, dims.height)
         return dims
 
     @size.setter
     def size(self, new_size: tuple[int, int]) -> None:
+        # super() reads properties but cannot assign them, so the base setter is called directly;
+        # mypy types Console.size read on the class as the property's value, not the property object
         Console.size.fset(self, new_size)  # type: ignore[attr-defined]
 
 

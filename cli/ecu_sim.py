@@ -115,8 +115,8 @@ def command(
         signal.signal(signal.SIGTERM, lambda *_: sim.stop())
         signal.signal(signal.SIGINT, lambda *_: sim.stop())
         def progress(k: int) -> None:
-            if mute_at is not None and k == mute_at[0]:
-                slave.mute(mute_at[1])  # type: ignore[union-attr]
+            if mute_at is not None and slave is not None and k == mute_at[0]:  # --xcp-mute needs --xcp
+                slave.mute(mute_at[1])
 
         try:
             rec = sim.run(cycles, progress)

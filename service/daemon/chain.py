@@ -122,7 +122,7 @@ class InputChain:
         res = None
         if self.learner is not None:
             if self.applied is not None:
-                self._judge_applied(sample)
+                self._judge_applied(sample, self.applied, self.learner)
             res = self.learner.cycle(sample, self.trusted())
             self.last_result = res
             self.learning_cycles += res.learning
@@ -132,8 +132,9 @@ class InputChain:
         if self.on_cycle is not None:
             self.on_cycle(res, sample)
 
-    def _judge_applied(self, sample: CycleSample) -> None:
-        """Learn only from an injection that used the theta railcal sent for it."""
+    def _judge_applied(self, sample: CycleSample, tracker: AppliedTracker, learner: Learner) -> None:
+        """Learn only from an injection that used the theta railcal sent for it (``tracker`` and
+        ``learner``: this chain's, when it has both)."""
         c = sample.counter if sample.counter is not None else sample.index
         v = sample.values
         stale = sample.stale
@@ -144,12 +145,12 @@ class InputChain:
         if self._applied_values is not None:
             src = v.get("theta_source")
             mine = src is not None and "theta_source" not in stale and int(src) in self._applied_values
-        self.applied.echo(c - 1, applied, None if ref is None else int(ref), mine)  # type: ignore[union-attr]
-        verdict = self.applied.check(c)  # type: ignore[union-attr]
+        tracker.echo(c - 1, applied, None if ref is None else int(ref), mine)
+        verdict = tracker.check(c)
         if verdict.differs:
-            self.learner.external_freeze |= Freeze.APPLIED_DIFFERS  # type: ignore[union-attr]
+            learner.external_freeze |= Freeze.APPLIED_DIFFERS
         else:
-            self.learner.external_freeze &= ~Freeze.APPLIED_DIFFERS  # type: ignore[union-attr]
+            learner.external_freeze &= ~Freeze.APPLIED_DIFFERS
 
     def sent(self, cycle_ref: int | None, theta: float) -> None:
         """The daemon sent ``theta`` as the answer for injection ``cycle_ref``."""

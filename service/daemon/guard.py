@@ -16,13 +16,14 @@ class SteadyDetector:
 
     def __init__(self, g: GuardSection) -> None:
         self.g = g
+        self._window = g.steady_window
         self._speed: deque[float] = deque(maxlen=g.steady_window)
         self._fuel: deque[float] = deque(maxlen=g.steady_window)
 
     def update(self, speed_rpm: float, fuel_kg: float) -> bool:
         self._speed.append(speed_rpm)
         self._fuel.append(fuel_kg)
-        if len(self._speed) < self._speed.maxlen:  # type: ignore[operator]
+        if len(self._speed) < self._window:
             return False
         return (max(self._speed) - min(self._speed) <= self.g.speed_band_rpm
                 and (max(self._fuel) - min(self._fuel)) * 1e6 <= self.g.fuel_band_mg)

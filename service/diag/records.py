@@ -366,12 +366,14 @@ class RecordWriter:
             return
         if not self._started:
             self._start()
+        f = self._f
+        assert f is not None  # opened by _start()
         self._w.writerow(csv_cells(row))
         if self.flush_s is not None and (now := time.monotonic()) - self._flushed >= self.flush_s:
-            self._f.flush()  # type: ignore[union-attr]
+            f.flush()
             self._flushed = now
-        if self.max_bytes and self._f.tell() > self.max_bytes:  # type: ignore[union-attr]
-            self._f.close()  # type: ignore[union-attr]
+        if self.max_bytes and f.tell() > self.max_bytes:
+            f.close()
             os.replace(self.path, _next_free(self.path))
             self.rotations += 1
             self._open("w")
