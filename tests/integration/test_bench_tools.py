@@ -124,7 +124,8 @@ def record_fixture(log_path: Path = FIXTURE_LOG, cfg_path: Path = FIXTURE_CFG, c
 def test_dump_dbc_matches_golden_file():
     r = invoke("dump-dbc")
     assert r.stdout == GOLDEN_DUMP.read_text(encoding="utf-8"), \
-        "dump-dbc output changed; if dbc/railcal.dbc changed on purpose: python tests/integration/test_bench_tools.py --golden"
+        ("dump-dbc output changed; if dbc/railcal.dbc changed on purpose: "
+         "python tests/integration/test_bench_tools.py --golden")
     assert "0x0C0 ECU_Engine  8 bytes  10 ms  sender ECU" in r.stdout
     assert "  EngineSpeed   16|16@1+ (0.25,0) [0|16383.75] rpm  — Crankshaft speed." in r.stdout
 

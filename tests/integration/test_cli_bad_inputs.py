@@ -66,7 +66,8 @@ def cases() -> list[tuple[str, list[str], int]]:
         add(f"check-config:{f}", ["check-config", cfg])
         add(f"run:{f}", ["run", "--config", cfg])
         add(f"status:{f}", ["status", "--config", cfg, "--interface", "virtual", "--channel", CHAN, "--timeout", "0.1"])
-        add(f"monitor:{f}", ["monitor", "--config", cfg, "--interface", "virtual", "--channel", CHAN, "--duration", "0.1"])
+        add(f"monitor:{f}", ["monitor", "--config", cfg, "--interface", "virtual", "--channel", CHAN,
+                             "--duration", "0.1"])
         add(f"record:{f}", ["record", "--config", cfg, "--csv", "out/c.csv", "--log", "out/f.blf", "--duration", "0.1"])
         add(f"replay-config:{f}", ["replay", str(GOOD_LOG), "--config", cfg, "--csv", "out/r.csv"])
     for f in SCENARIOS + ["no-such-shipped-scenario"]:
@@ -77,7 +78,8 @@ def cases() -> list[tuple[str, list[str], int]]:
         add(f"demo:{f}", ["demo", "-s", scn, "--json-file", "out/d.json"])
         add(f"ecu-sim:{f}", ["ecu-sim", "-s", scn, "--interface", "virtual", "--channel", CHAN, "--cycles", "5"])
     for f in LOGS:
-        add(f"replay:{f}", ["replay", _bad(f), "--config", str(GOOD_CFG), "--csv", "out/r.csv", "--json-file", "out/r.json"])
+        add(f"replay:{f}", ["replay", _bad(f), "--config", str(GOOD_CFG), "--csv", "out/r.csv",
+                            "--json-file", "out/r.json"])
     add("replay:truncated.blf", ["replay", f"{GEN}/truncated.blf", "--config", str(GOOD_CFG)], 1)
     for f in CSVS:
         add(f"identify-sensor:{f}", ["identify-sensor", _bad(f), "--json-file", "out/i.json"])
@@ -98,7 +100,8 @@ def cases() -> list[tuple[str, list[str], int]]:
                  ["--cycles", "100000000000000000000"], ["--speed", "0"], ["--speed", "nan"], ["--plot", "out/x.xyz"],
                  ["--json-file", "out/none/x.json"], ["--plot", "out"]],
         "ecu-sim": [["--interface", "no-such-interface"], ["--mute", "garbage"], ["--mute", "ECU_Engine@a-b"],
-                    ["--speed", "0"], ["--theta-timeout-ms", "-5"], ["--interface", "virtual", "--csv", "out/none/e.csv"],
+                    ["--speed", "0"], ["--theta-timeout-ms", "-5"],
+                    ["--interface", "virtual", "--csv", "out/none/e.csv"],
                     ["--interface", "virtual", "--json-file", "out"]],
         "identify-sensor": [["--period", "0"], ["--max-delay", "-1"], ["--max-lag", "inf"]],
         "run": [["--config", str(BENCH_TOML), "--max-cycles", "0"]],
@@ -117,7 +120,8 @@ def cases() -> list[tuple[str, list[str], int]]:
                    [str(GOOD_LOG), "--config", str(GOOD_CFG), "--csv", "out/none/x.csv"],
                    [str(GOOD_LOG), "--config", str(GOOD_CFG), "--json-file", "out"]],
         "plot": [[f"{GEN}/run.csv", "-o", "out/x.xyz"], [f"{GEN}/run.csv", "-o", "out"],
-                 [f"{GEN}/run.csv", "-o", "out/none/x.png"], [f"{GEN}/run.csv", "-o", "out/p.png", "--json-file", "out"]],
+                 [f"{GEN}/run.csv", "-o", "out/none/x.png"],
+                 [f"{GEN}/run.csv", "-o", "out/p.png", "--json-file", "out"]],
         "install-service": [["--root", str(BAD / "empty.toml")], ["--bitrate", "1"]],
         "check-config": [[str(BENCH_TOML), "--json-file", "out/none/x.json"]],
         "dump-dbc": [["--json-file", "out"]],
@@ -216,7 +220,8 @@ def test_truncated_log_replays_what_it_holds(derived, tmp_path):
     assert s["truncated"] is True and "header says" in s["log_truncated"]
     assert s["frames"] > 5000 and s["cycles"] > 100  # replayed what it holds
     assert "warning:" in r.stderr and "ends early" in r.stderr and "Traceback" not in r.stderr
-    assert len((tmp_path / "r.csv").read_text().splitlines()) == s["cycles"] + 2  # comment + header + the cycles it holds
+    # comment + header + the cycles it holds
+    assert len((tmp_path / "r.csv").read_text().splitlines()) == s["cycles"] + 2
     whole = CliRunner().invoke(app, ["replay", str(GOOD_LOG), "--config", str(GOOD_CFG), "--json"])
     assert whole.exit_code == 0 and '"truncated": false' in whole.stdout
 

@@ -89,7 +89,8 @@ def test_good_frames_decode_to_si(rig):
     assert v["engine_speed"] == pytest.approx(1200.0) and v["fuel_desired"] == pytest.approx(20e-6)
     assert rig.good("ECU_Rail")["rail_pressure"] == pytest.approx(150e6)
     v = rig.good("ECU_Exhaust")
-    assert v["exhaust_pressure"] == pytest.approx(155e3) and v["exhaust_temp"] == pytest.approx(700.0, abs=0.02)  # 0.02 degC/bit
+    assert v["exhaust_pressure"] == pytest.approx(155e3)
+    assert v["exhaust_temp"] == pytest.approx(700.0, abs=0.02)  # 0.02 degC/bit
     lam = 2.4
     expected_fe = 0.232 * 14.5 * (lam - 1.0) / (lam * 14.5 + 1.0)
     assert rig.good("LAMBDA_Status")["exhaust_o2"] == pytest.approx(expected_fe, rel=1e-3)

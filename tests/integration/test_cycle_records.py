@@ -64,8 +64,9 @@ def files(tmp_path_factory) -> dict[str, Path]:
     out["simulate.mf4"] = d / "simulate.mf4"
     invoke("simulate", "-s", "sensor-step-test", "--csv", out["simulate.mf4"], "-q")
     out["ecu-sim"] = d / "ecu.csv"
-    invoke("ecu-sim", "-s", "sensor-step-test", "--interface", "virtual", "--channel", f"railcal-ecu-{uuid.uuid4().hex[:8]}",
-           "--cycles", "700", "--speed", "50", "--csv", out["ecu-sim"])
+    invoke("ecu-sim", "-s", "sensor-step-test", "--interface", "virtual",
+           "--channel", f"railcal-ecu-{uuid.uuid4().hex[:8]}", "--cycles", "700", "--speed", "50",
+           "--csv", out["ecu-sim"])
     # the live bench: the daemon records itself while `railcal record` listens
     scn = load_scenario("sensor-step-test")
     channel = f"railcal-rec-{uuid.uuid4().hex[:8]}"
@@ -124,7 +125,8 @@ def test_every_record_is_one_schema_and_plots(files, producer, tmp_path):
     r = invoke("plot", files[producer], "-o", png, "--json")
     info = json.loads(r.stdout)
     assert info["rows"] == len(rec) and png.read_bytes()[:8] == PNG and png.stat().st_size > 10_000
-    assert info["fuel"] == {"simulate": "actual", "ecu-sim": "actual", "replay": "estimated"}.get(producer.split(".")[0])
+    fuel = {"simulate": "actual", "ecu-sim": "actual", "replay": "estimated"}
+    assert info["fuel"] == fuel.get(producer.split(".")[0])
 
 
 @pytest.mark.parametrize("producer", ["simulate", "simulate.mf4", "replay", "replay.mf4", "record", "daemon"])
@@ -251,7 +253,8 @@ def test_without_asammdf_every_mf4_path_is_a_one_line_exit_2(tmp_path, files):
         "ecu-sim": ["ecu-sim", "--interface", "virtual", "--channel", "x", "--cycles", "5", "--csv",
                     str(tmp_path / "e.mf4")],
     }
-    prog = "import sys; sys.modules['asammdf'] = None; from railcal.cli.app import main; sys.argv[0] = 'railcal'; main()"
+    prog = ("import sys; sys.modules['asammdf'] = None; from railcal.cli.app import main; "
+            "sys.argv[0] = 'railcal'; main()")
     for name, argv in cases.items():
         r = subprocess.run([sys.executable, "-c", prog, *argv], capture_output=True, text=True, env=subprocess_env(),
                            timeout=300)

@@ -244,7 +244,8 @@ def test_j1939_flag_on_a_later_input_of_the_same_message(tmp_path, other_db):
     text = write_config(tmp_path, "ic1").read_text()
     text = text.replace('[inputs.exhaust_temp]\nvalue = 426.85\nunit = "degC"\n', "")
     text = text.replace("[inputs.intake_pressure]\n",
-                        '[inputs.exhaust_temp]\nmessage = "IC1"\nsignal = "EngExhGasTemp"\n\n[inputs.intake_pressure]\n')
+                        '[inputs.exhaust_temp]\nmessage = "IC1"\nsignal = "EngExhGasTemp"\n\n'
+                        '[inputs.intake_pressure]\n')
     path = tmp_path / "order.toml"
     path.write_text(text)
     cfg = load_config(path)

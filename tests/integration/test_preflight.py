@@ -41,8 +41,8 @@ def test_what_run_cannot_use_is_refused_by_both(tmp_path, section, values, words
 def test_non_physical_fixed_value(tmp_path):
     cfg = load_config(BENCH_TOML)
     inputs = dict(cfg.inputs)
-    inputs["exhaust_temp"] = inputs["exhaust_temp"].model_copy(update={"message": None, "signal": None, "value": -5000.0,
-                                                                        "unit": "K"})
+    inputs["exhaust_temp"] = inputs["exhaust_temp"].model_copy(
+        update={"message": None, "signal": None, "value": -5000.0, "unit": "K"})
     cfg = cfg.model_copy(update={"inputs": inputs})
     with pytest.raises(ConfigError, match=r"inputs.exhaust_temp.value: -5000 \(SI\) is outside the physical range"):
         preflight(cfg, BENCH_TOML.parent)

@@ -85,7 +85,8 @@ def test_kill9_of_a_locked_writer_with_an_identity_25_times(tmp_path):
         rep = StateStore(tmp_path, ident).load()
         assert rep.problems == [] and rep.set_aside == [], rep.problems
         assert rep.state.identity == ident and rep.state.seq >= last_seq
-        assert rep.state.cells[1] == rep.state.cells[0][::-1] == [rep.state.seq * 1e-6 + j * 1e-3 for j in range(10)][::-1]
+        expected = [rep.state.seq * 1e-6 + j * 1e-3 for j in range(10)]
+        assert rep.state.cells[1] == rep.state.cells[0][::-1] == expected[::-1]
         last_seq = rep.state.seq
     assert last_seq > 25
     assert {p.name for p in tmp_path.iterdir()} <= set(SLOTS) | set(TEMP_FILES) | {LOCK_FILE}

@@ -37,7 +37,8 @@ ENGINE = {"bore_m": 0.098, "stroke_m": 0.106, "cylinders": 8}
 UTC = r"\d{8}T\d{6}Z(-\d+)?"
 
 
-def ident(n: int = 10, speed=(1000.0, 2000.0), fuel=(20.0,), output="RC_Theta.Theta id=0x18FF5001", **engine) -> StateIdentity:
+def ident(n: int = 10, speed=(1000.0, 2000.0), fuel=(20.0,), output="RC_Theta.Theta id=0x18FF5001",
+          **engine) -> StateIdentity:
     return StateIdentity(n, speed, fuel, output, {**ENGINE, **engine})
 
 
@@ -62,7 +63,8 @@ def test_identity_of_the_bench_configuration():
     assert a.mismatch(LearnedState(10, {0: [0.0] * 10}, identity=a)) is None
     changed = cfg.model_copy(update={"engine": cfg.engine.model_copy(update={"bore_m": 0.1})})
     b = StateIdentity.from_config(changed, route.frame_id)
-    assert b.mismatch(LearnedState(10, {0: [0.0] * 10}, identity=a)) == ("engine-bore_m-0.098", "engine.bore_m 0.098, configured 0.1")
+    assert b.mismatch(LearnedState(10, {0: [0.0] * 10}, identity=a)) == ("engine-bore_m-0.098",
+                                                                         "engine.bore_m 0.098, configured 0.1")
 
 
 def test_save_writes_the_identity_and_refuses_another(tmp_path):
@@ -136,7 +138,8 @@ def test_only_the_mismatched_slot_is_set_aside_the_other_restores(tmp_path):
 @pytest.mark.parametrize("changed, tag, words", [
     (ident(speed=(1500.0,)), "grid-3x2", "cell grid 3x2"),
     (ident(fuel=()), "grid-3x2", "configured 3x1"),
-    (ident(output="RC_Theta2.Theta id=0x100"), "output-RC_Theta.Theta_id=0x18FF5001", "output 'RC_Theta.Theta id=0x18FF5001'"),
+    (ident(output="RC_Theta2.Theta id=0x100"), "output-RC_Theta.Theta_id=0x18FF5001",
+     "output 'RC_Theta.Theta id=0x18FF5001'"),
     (ident(bore_m=0.1), "engine-bore_m-0.098", "engine.bore_m 0.098, configured 0.1"),
     (ident(cylinders=6), "engine-cylinders-8", "engine.cylinders 8, configured 6"),
 ])
@@ -149,8 +152,9 @@ def test_each_part_of_the_identity_sets_aside(tmp_path, changed, tag, words):
 
 
 def test_engine_parameters_known_to_one_side_only_do_not_set_aside(tmp_path):
-    StateStore(tmp_path, StateIdentity(10, (1000.0, 2000.0), (20.0,), "o", {"bore_m": 0.098, "retired_param": 3})).save(learned(10, 1))
-    rep = StateStore(tmp_path, StateIdentity(10, (1000.0, 2000.0), (20.0,), "o", {"bore_m": 0.098, "new_param": 1.5})).load()
+    grid = (10, (1000.0, 2000.0), (20.0,), "o")
+    StateStore(tmp_path, StateIdentity(*grid, {"bore_m": 0.098, "retired_param": 3})).save(learned(10, 1))
+    rep = StateStore(tmp_path, StateIdentity(*grid, {"bore_m": 0.098, "new_param": 1.5})).load()
     assert rep.problems == [] and rep.state.seq == 1
 
 
@@ -160,7 +164,8 @@ def test_a_set_aside_name_that_exists_is_never_overwritten(tmp_path):
     taken = {}
     for t in (now, now + 1, now + 2):  # this second and the next: the move picks one of them
         stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime(t))
-        for name in (f"{SLOTS[1]}.other-cycles_per_iteration-10-{stamp}", f"{SLOTS[1]}.other-cycles_per_iteration-10-{stamp}-2"):
+        for name in (f"{SLOTS[1]}.other-cycles_per_iteration-10-{stamp}",
+                     f"{SLOTS[1]}.other-cycles_per_iteration-10-{stamp}-2"):
             (tmp_path / name).write_bytes(name.encode())
             taken[name] = name.encode()
     rep = StateStore(tmp_path, ident(20)).load()

@@ -239,7 +239,8 @@ def test_xcp_load_at_6000_rpm(a2l, channel, slave, readback, frames_per_write):
         assert n == frames_per_write
         share = bits * writes_per_s / 500_000
         assert 6 * 67 <= bits <= 6 * 160 and share < 0.1
-        print(f"{readback} {name}: {n} frames, {bits} bits per write+read-back; at 6000 rpm {n * writes_per_s:.0f} frames/s, "
+        print(f"{readback} {name}: {n} frames, {bits} bits per write+read-back; "
+              f"at 6000 rpm {n * writes_per_s:.0f} frames/s, "
               f"{bits * writes_per_s / 1000:.1f} kbit/s = {100 * share:.2f} % of 500 kbit/s")
 
 

@@ -110,7 +110,8 @@ def a2l(tmp_path_factory):
 def test_a2l(tmp_path_factory):
     """The shipped A2L plus two characteristics no real ECU should have (a read-back and a refusal)."""
     d = tmp_path_factory.mktemp("variant")
-    text = ECU_A2L.read_text().replace('    /begin GROUP InjectorCorrection', EXTRA + '    /begin GROUP InjectorCorrection')
+    group = '    /begin GROUP InjectorCorrection'
+    text = ECU_A2L.read_text().replace(group, EXTRA + group)
     (d / "test-ecu.a2l").write_text(text)
     with A2l(d / "test-ecu.a2l", cache_dir=d / "cache") as a:
         yield a
@@ -376,7 +377,8 @@ def test_close_with_the_link_down_leaves_it_to_the_ecu(a2l, channel, slave, xcp_
 # --------------------------------------------------------------------------- seed & key
 
 def test_locked_calibration_is_reported_by_resource(a2l, channel, xcp_log):
-    with XcpSlave(a2l, "virtual", channel, locked=RESOURCE_CALPAG, key_function=lambda s: bytes(b ^ KEY for b in s)) as slave:
+    with XcpSlave(a2l, "virtual", channel, locked=RESOURCE_CALPAG,
+                  key_function=lambda s: bytes(b ^ KEY for b in s)) as slave:
         with xcp_route(a2l, channel) as route:
             assert wait_until(lambda: route.deliver(1.1, 0, True, None, no_frames) is not None
                               and route.link == "locked", 10)
@@ -392,7 +394,8 @@ def test_locked_calibration_is_reported_by_resource(a2l, channel, xcp_log):
 
 def _unlocks(a2l, channel, seed_key: SeedKeySection, base_dir: Path) -> None:
     c = a2l.characteristic("InjCorr_Theta")
-    with XcpSlave(a2l, "virtual", channel, locked=RESOURCE_CALPAG, key_function=lambda s: bytes(b ^ KEY for b in s)) as slave:
+    with XcpSlave(a2l, "virtual", channel, locked=RESOURCE_CALPAG,
+                  key_function=lambda s: bytes(b ^ KEY for b in s)) as slave:
         sec = section(seed_key=seed_key)
         session = XcpSession(a2l, sec, "virtual", channel, base_dir=base_dir)
         route = XcpRoute(a2l, sec, (0.8, 1.25), None, session)
@@ -613,7 +616,8 @@ def test_daemon_learns_over_xcp_freezes_while_the_ecu_is_mute_and_resumes(scenar
     assert set(np.round(rec.theta, 6)) <= {1.0} | set(np.round(rec.theta, 6)[source == THETA_RAILCAL])
     assert abs(actual[-100:].mean() - 20.0) < 0.2 and source[-1] == THETA_RAILCAL  # learning resumed
     # the mute costs one reconnect; a loaded machine may add a late answer (a timeout) of its own
-    assert counters["xcp_reconnects"] >= 1 and set(counters["xcp_errors_by_code"]) <= {"ERR_TIMEOUT", "OUT_OF_SEQUENCE", "READBACK_MISMATCH"}
+    assert counters["xcp_reconnects"] >= 1
+    assert set(counters["xcp_errors_by_code"]) <= {"ERR_TIMEOUT", "OUT_OF_SEQUENCE", "READBACK_MISMATCH"}
     assert counters["xcp_readback_mismatches"] <= counters["xcp_errors_by_code"].get("OUT_OF_SEQUENCE", 0)
     assert counters["xcp_writes"] >= 1000 and daemon.xcp.session.state == "closed"
     assert slave.read_theta() == 1.0  # the daemon stopped: the neutral value

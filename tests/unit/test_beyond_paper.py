@@ -165,7 +165,8 @@ def test_readme_beyond_the_paper_figures(case1_auto_noisy):
     assert (s["auto_gains"]["0"]["L"], s["auto_gains"]["0"]["K"]) == (-6.0, 4.0)
     assert (round(s["criterion_max_rho"], 3), round(s["criterion_margin"], 3)) == (0.893, 0.107)
     en, nf = s["ensemble"], s["noise_free"]
-    assert (en["cycles_to_1pct"], en["cycles_to_0_5pct"], nf["cycles_to_1pct"], nf["cycles_to_0_5pct"]) == (60, 80, 60, 90)
+    assert (en["cycles_to_1pct"], en["cycles_to_0_5pct"]) == (60, 80)
+    assert (nf["cycles_to_1pct"], nf["cycles_to_0_5pct"]) == (60, 90)
     assert [round(v, 3) for v in (en["fuel_rms_mg_after_mean"], s["fuel_rms_mg_after"], en["fuel_rms_mg_after_max"])] \
         == [0.212, 0.186, 0.270]
     delayed = load_scenario("case1-sensor-delay")

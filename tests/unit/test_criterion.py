@@ -52,8 +52,10 @@ def test_static_gain_is_minus_lambda_s_over_intake_plus_fuel(geom):
             want = -LAMBDA_S / (m.m_ic + m_f)
             assert abs(g1 - want) <= 1e-12 * abs(want)
     # SPEC 7 accuracy budget: about -3.1e-3 per mg at 1200 rpm, -2.6e-3 per mg at 1800 rpm
-    assert cr.static_gain(om.coefficients(om.gas_masses(geom, **CASE1), MF)) * 1e-6 == pytest.approx(-3.1e-3, abs=0.05e-3)
-    assert cr.static_gain(om.coefficients(om.gas_masses(geom, **CASE2), MF)) * 1e-6 == pytest.approx(-2.6e-3, abs=0.05e-3)
+    gain1 = cr.static_gain(om.coefficients(om.gas_masses(geom, **CASE1), MF))
+    gain2 = cr.static_gain(om.coefficients(om.gas_masses(geom, **CASE2), MF))
+    assert gain1 * 1e-6 == pytest.approx(-3.1e-3, abs=0.05e-3)
+    assert gain2 * 1e-6 == pytest.approx(-2.6e-3, abs=0.05e-3)
 
 
 def test_transfer_function_equals_state_space(c1):

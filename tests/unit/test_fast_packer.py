@@ -26,7 +26,8 @@ def values_for(message):
     """In-range physical values of every signal of ``message``, on the signal's raw grid."""
     parts = {}
     for s in message.signals:
-        raw_lo, raw_hi = (-(1 << (s.length - 1)), (1 << (s.length - 1)) - 1) if s.is_signed else (0, (1 << s.length) - 1)
+        raw_lo, raw_hi = ((-(1 << (s.length - 1)), (1 << (s.length - 1)) - 1) if s.is_signed
+                          else (0, (1 << s.length) - 1))
         lo = s.minimum if s.minimum is not None else s.offset + s.scale * raw_lo
         hi = s.maximum if s.maximum is not None else s.offset + s.scale * raw_hi
         k_lo, k_hi = math.ceil((lo - s.offset) / s.scale - 1e-9), math.floor((hi - s.offset) / s.scale + 1e-9)

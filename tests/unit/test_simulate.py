@@ -414,7 +414,8 @@ def test_the_calibrator_model_defaults_to_the_true_engine_only_when_omitted(tmp_
     assert (given.calibrator_model.sensor_delay_cycles, given.calibrator_model.sensor_lag_s) == (0, 0.0)
     assert load_scenario("sensor-step-test").calibrator_model.sensor_delay_cycles == 0
     # points that differ in volumetric efficiency need an explicit one: the model has a single value
-    text = shipped_text("transient-cells").replace("volumetric_efficiency = 0.92    #", "volumetric_efficiency = 0.90    #")
+    text = shipped_text("transient-cells").replace("volumetric_efficiency = 0.92    #",
+                                                   "volumetric_efficiency = 0.90    #")
     (tmp_path / "eta.toml").write_text(text)
     with pytest.raises(ConfigError, match="model: the points differ in volumetric_efficiency"):
         load_scenario(tmp_path / "eta.toml")

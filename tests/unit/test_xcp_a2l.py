@@ -44,7 +44,8 @@ def test_a2ltool_strict_check_is_clean():
 
 def test_theta_value_codec_and_limits(a2l):
     c = a2l.characteristic("InjCorr_Theta")
-    assert (c.kind, c.address, c.extension, c.encoding.datatype, c.encoding.byte_order) == ("VALUE", 0x10000, 0, "UWORD", "little")
+    assert (c.kind, c.address, c.extension) == ("VALUE", 0x10000, 0)
+    assert (c.encoding.datatype, c.encoding.byte_order) == ("UWORD", "little")
     assert (c.lower, c.upper, c.read_only, c.conversion.kind) == (0.5, 1.5, False, "RAT_FUNC")
     assert c.encode(1.0) == (32768).to_bytes(2, "little")
     assert c.decode(b"\x00\xa0") == pytest.approx(1.25)
@@ -142,10 +143,13 @@ SMALL = """ASAP2_VERSION 1 71
     /begin MOD_COMMON "" BYTE_ORDER MSB_FIRST /end MOD_COMMON
     /begin COMPU_METHOD CM_Lin "" LINEAR "%6.2" "x" COEFFS_LINEAR 0.5 10 /end COMPU_METHOD
     /begin RECORD_LAYOUT RL_ROW FNC_VALUES 1 SWORD ROW_DIR DIRECT /end RECORD_LAYOUT
-    /begin RECORD_LAYOUT RL_STD AXIS_PTS_X 1 UBYTE INDEX_INCR DIRECT FNC_VALUES 2 UBYTE ROW_DIR DIRECT /end RECORD_LAYOUT
+    /begin RECORD_LAYOUT RL_STD AXIS_PTS_X 1 UBYTE INDEX_INCR DIRECT
+      FNC_VALUES 2 UBYTE ROW_DIR DIRECT /end RECORD_LAYOUT
     /begin CHARACTERISTIC RowMap "" MAP 0x100 RL_ROW 0 CM_Lin -100 100
       /begin AXIS_DESCR FIX_AXIS NO_INPUT_QUANTITY NO_COMPU_METHOD 3 0 10 FIX_AXIS_PAR_DIST 0 5 3 /end AXIS_DESCR
-      /begin AXIS_DESCR FIX_AXIS NO_INPUT_QUANTITY NO_COMPU_METHOD 2 0 10 /begin FIX_AXIS_PAR_LIST 1 7 /end FIX_AXIS_PAR_LIST /end AXIS_DESCR
+      /begin AXIS_DESCR FIX_AXIS NO_INPUT_QUANTITY NO_COMPU_METHOD 2 0 10
+        /begin FIX_AXIS_PAR_LIST 1 7 /end FIX_AXIS_PAR_LIST
+      /end AXIS_DESCR
     /end CHARACTERISTIC
     /begin CHARACTERISTIC StdCurve "" CURVE 0x200 RL_STD 0 NO_COMPU_METHOD 0 255
       /begin AXIS_DESCR STD_AXIS NO_INPUT_QUANTITY NO_COMPU_METHOD 4 0 255 /end AXIS_DESCR
@@ -194,7 +198,8 @@ def _reference_stuff_count(bits):
 
 @pytest.mark.parametrize("can_id,ext,data", [(0x1E000101, True, bytes(8)), (0x1E000102, True, b"\xff"),
                                              (0x7FF, False, bytes(8)), (0x0C0, False, b"\x12\x34"),
-                                             (0x0, False, b""), (0x1E000101, True, b"\xf6\x00\x00\x00\x00\x00\x01\x00")])
+                                             (0x0, False, b""),
+                                             (0x1E000101, True, b"\xf6\x00\x00\x00\x00\x00\x01\x00")])
 def test_frame_bits_against_an_independent_stuffer(can_id, ext, data):
     section = stuffed_section(can_id, ext, data)
     assert len(section) == (54 if ext else 34) + 8 * len(data)

@@ -80,7 +80,8 @@ def a2l(tmp_path_factory):
 @pytest.fixture(scope="module")
 def variant(tmp_path_factory):
     d = tmp_path_factory.mktemp("variant")
-    text = ECU_A2L.read_text().replace("    /begin GROUP InjectorCorrection", EXTRA + "    /begin GROUP InjectorCorrection")
+    group = "    /begin GROUP InjectorCorrection"
+    text = ECU_A2L.read_text().replace(group, EXTRA + group)
     (d / "variant.a2l").write_text(text)
     with A2l(d / "variant.a2l", cache_dir=d / "cache") as a:
         yield a

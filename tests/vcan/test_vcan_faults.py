@@ -29,7 +29,8 @@ def test_lambda_message_stops_then_resumes(tmp_path):
     d = daemon(cfg, tmp_path)
     e = Proc(["railcal", "ecu-sim", "-s", "paper-case1", "--interface", "socketcan", "--channel", "vcan0",
               "--speed", str(SPEED), "--cycles", "460", "--lockstep-ms", "300", "--mute", "LAMBDA_Status@250-299",
-              "--json-file", str(tmp_path / "ecu.json"), "--csv", str(tmp_path / "ecu.csv")], tmp_path / "ecu-muted.log")
+              "--json-file", str(tmp_path / "ecu.json"), "--csv", str(tmp_path / "ecu.csv")],
+             tmp_path / "ecu-muted.log")
     assert e.p.wait(400) == 0, tail(e)
     rc = d.stop()
     assert rc == 0, (rc, tail(d))  # a clean stop (tests/integration/test_stop_signal.py has the why)
@@ -40,7 +41,8 @@ def test_lambda_message_stops_then_resumes(tmp_path):
     assert any(by_counter[c]["learning"] == "1" for c in range(200, 250) if c in by_counter)
     # within one cycle of the lambda frames stopping (their 50 ms timeout = 2 cycles at 4x): frozen
     frozen = [c for c in range(252, 300) if c in by_counter]
-    assert frozen and all(by_counter[c]["learning"] == "0" and "stale" in by_counter[c]["freeze_reasons"] for c in frozen)
+    assert frozen
+    assert all(by_counter[c]["learning"] == "0" and "stale" in by_counter[c]["freeze_reasons"] for c in frozen)
     held = [float(by_counter[c]["theta"]) for c in frozen]
     before = [float(by_counter[c]["theta"]) for c in range(240, 250) if c in by_counter]
     # theta held: the learned 10-cycle pattern goes on unchanged (theta(k) = theta(k-10))

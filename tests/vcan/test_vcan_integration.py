@@ -236,7 +236,8 @@ def test_interface_down_up_daemon_recovers_without_restart(tmp_path):
     rows = read_csv(tmp_path / "cycles.csv")
     # cycles assembled right after the outage are frozen (model restart, warm-up), learning resumes later
     after = rows[n_before:]
-    assert any(r["learning"] == "0" and r["freeze"] not in ("", "0") for r in after)  # frozen (stale or not steady) after the gap
+    # frozen (stale or not steady) after the gap
+    assert any(r["learning"] == "0" and r["freeze"] not in ("", "0") for r in after)
     assert any(r["learning"] == "1" for r in after)
 
 

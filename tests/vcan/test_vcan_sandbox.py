@@ -58,7 +58,8 @@ def service_pid(outer: subprocess.Popen) -> int:
 CAN_PROBE = r"""
 import errno, json, os, socket, time
 import can
-r = {"uid_map": open("/proc/self/uid_map").read().split(), "caps": open("/proc/self/status").read().split("CapEff:")[1].split()[0]}
+r = {"uid_map": open("/proc/self/uid_map").read().split(),
+     "caps": open("/proc/self/status").read().split("CapEff:")[1].split()[0]}
 try:
     socket.socket(socket.AF_NETLINK, socket.SOCK_RAW)
     r["netlink"] = "ok"
