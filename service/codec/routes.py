@@ -23,7 +23,7 @@ import can
 from can.typechecking import CanFilter
 from cantools.database.can import Message
 
-from railcal.codec.dbcload import J1939_PGN_MASK, DbcSet
+from railcal.codec.dbcload import DbcSet
 from railcal.codec.e2e import compute_crc, layout_from_message
 from railcal.codec.outputs import FrameEncoder, decode_numbers
 from railcal.errors import ConfigError
@@ -230,11 +230,6 @@ class MessageRoute(OutputRoute):
         return ThetaReport(self.form.to_theta(float(v[self.theta_signal])), None if cell is None else int(cell),
                            None if valid is None else bool(valid), msg.timestamp if t is None else t,
                            None if ref is None else int(ref))
-
-
-def pgn_of(frame_id: int) -> int:
-    """The PGN bits of a 29-bit J1939 ID (priority and source address masked out)."""
-    return frame_id & J1939_PGN_MASK
 
 
 def build_route(output: OutputSection, dbcs: DbcSet, bounds: tuple[float, float]) -> OutputRoute:

@@ -176,15 +176,6 @@ class CycleAssembler:
         self._next_boundary = boundary + period
         return self._close(boundary, missed)
 
-    def stale_now(self, now: float) -> frozenset[str]:
-        """Inputs that are stale at time ``now``."""
-        out = []
-        for name, timeout in self.timeouts.items():
-            t = self.times.get(name)
-            if t is None or now - t > timeout:
-                out.append(name)
-        return frozenset(out)
-
     def _close(self, t: float, missed: int) -> CycleSample:
         ages = {n: t - self.times[n] for n in self.timeouts if n in self.times}
         stale = frozenset(n for n, to in self.timeouts.items() if n not in ages or ages[n] > to)
