@@ -1031,7 +1031,9 @@ def report(res: dict) -> str:
         L.append(f"4. per-cycle compute over {co['cycles']} cycles ({co['learning_cycles']} learning): "
                  f"Learner.cycle p50 {co['learner_us_p50']:.1f} / p99 {co['learner_us_p99']:.1f} us, "
                  f"theta_frame p50 {co['encode_us_p50']:.1f} / p99 {co['encode_us_p99']:.1f} us, "
-                 f"total p50 {co['total_us_p50']:.1f} / p99 {co['total_us_p99']:.1f} us")
+                 f"total p50 {co['total_us_p50']:.1f} / p99 {co['total_us_p99']:.1f} us; theta_frame share of the "
+                 f"total p50 {co['encode_us_p50'] / co['total_us_p50']:.2f} -> "
+                 f"{'PASS' if co['encode_us_p50'] <= 0.1 * co['total_us_p50'] else 'FAIL'} (target <= 0.10)")
     pe = (lv or {}).get("peer")
     cd = res.get("candump_capacity")
     if pe or cd:

@@ -4,11 +4,12 @@ from __future__ import annotations
 
 import math
 import random
+from collections.abc import Sequence
 
 import can
 from cantools.database.can import Message
 
-from railcal.codec.e2e import E2ELayout, E2EProtector, layout_from_message
+from railcal.codec.e2e import _COUNTER_MODULO, _TABLE, E2ELayout, E2EProtector, layout_from_message
 
 
 class EncodeRangeError(ValueError):
@@ -134,3 +135,104 @@ class FrameEncoder:
             payload = bytearray(self.protector.protect(payload))
         return can.Message(arbitration_id=self.message.frame_id, is_extended_id=self.message.is_extended_frame,
                            data=bytes(payload), is_fd=False)
+
+
+class SlotEncoder:
+    """Per-frame encoder of one output message in which only a fixed list of signals (the slots)
+    change from frame to frame, the others staying at physical 0 as :class:`FrameEncoder` sends
+    them: the constant part is packed once, each slot's value is range-checked like
+    :class:`FastPacker` and shifted into one integer, then the E2E Profile 1 counter and CRC are
+    written (:class:`railcal.codec.e2e.E2EProtector`'s rule, with the data-ID prefix of the CRC
+    precomputed). Several times cheaper than building a signal dict for :class:`FrameEncoder` on the
+    per-cycle path. Built only when it reproduces :class:`FrameEncoder` bit for bit on a set of test
+    values (:meth:`build`); a layout it does not model (a big-endian slot, floats, multiplexing)
+    gets None and the caller keeps the :class:`FrameEncoder`.
+
+    :param message: the cantools message.
+    :param slots: the signals given to :meth:`pack`, in that order.
+    :param layout: the E2E layout (None: the message is sent without counter and CRC).
+    """
+
+    def __init__(self, message: Message, slots: Sequence[str], layout: E2ELayout | None) -> None:
+        packer = FastPacker(message)
+        fields = {f[0]: f for f in packer.fields}
+        n = message.length
+        self.length = n
+        self.slots = []
+        keep = (1 << (8 * n)) - 1
+        for name in slots:
+            _, to_raw, lo, hi, raw_lo, raw_hi, mask, shift, le, choices = fields[name]
+            if not le:
+                raise ValueError(f"{name}: big-endian slot")
+            sig = message.get_signal_by_name(name)
+            ident = sig.conversion.scale == 1 and sig.conversion.offset == 0 and not sig.conversion.is_float
+            self.slots.append((name, None if ident else to_raw, lo, hi, raw_lo, raw_hi, mask, shift, choices))
+            keep &= ~(mask << shift)
+        base = int.from_bytes(packer.pack({s.name: 0 for s in message.signals}), "little")
+        self.layout = layout
+        if layout is not None:
+            keep &= ~(0xFF << (8 * layout.crc_byte)) & ~(0x0F << layout.counter_bit)
+            self._crc0 = _TABLE[_TABLE[layout.data_id & 0xFF] ^ (layout.data_id >> 8)]
+            self._covered = tuple(i for i in range(layout.length) if i != layout.crc_byte)
+        self.base = base & keep
+        self._counter = 0
+
+    @property
+    def counter(self) -> int:
+        """E2E counter the next :meth:`pack` writes."""
+        return self._counter
+
+    def pack(self, *values: float) -> bytes:
+        """The payload for the slot values (physical, in slot order).
+
+        :raises EncodeRangeError: a value outside its signal's physical or raw range (NaN too).
+        """
+        v = self.base
+        for (name, to_raw, lo, hi, raw_lo, raw_hi, mask, shift, choices), x in zip(self.slots, values):
+            if to_raw is None and type(x) is int and raw_lo <= x <= raw_hi and lo <= x <= hi:
+                v |= (x & mask) << shift  # an integer signal given an int in range: raw == physical
+                continue
+            if not lo <= x <= hi:
+                if not (choices and math.isfinite(x) and round(x) in choices):
+                    raise EncodeRangeError(f"{name} = {x!r} is outside [{lo}, {hi}]")
+            raw = round(x) if to_raw is None else to_raw(x)
+            if not raw_lo <= raw <= raw_hi:
+                raise EncodeRangeError(f"{name} = {x!r} (raw {raw}) does not fit its {mask.bit_length()} bits")
+            v |= (raw & mask) << shift
+        layout = self.layout
+        if layout is None:
+            return v.to_bytes(self.length, "little")
+        v |= self._counter << layout.counter_bit
+        self._counter = (self._counter + 1) % _COUNTER_MODULO
+        b = v.to_bytes(self.length, "little")
+        t = _TABLE
+        crc = self._crc0
+        for i in self._covered:
+            crc = t[crc ^ b[i]]
+        return (v | crc << (8 * layout.crc_byte)).to_bytes(self.length, "little")
+
+    @classmethod
+    def build(cls, message: Message, slots: Sequence[str], layout: E2ELayout | None,
+              samples: Sequence[Sequence[float]]) -> "SlotEncoder | None":
+        """The slot encoder, or None where it does not apply or differs from :class:`FrameEncoder`
+        on any of ``samples`` (slot value tuples) over two full counter periods."""
+        if FastPacker.build(message) is None:
+            return None
+        try:
+            enc = cls(message, slots, layout)
+        except (AttributeError, KeyError, TypeError, ValueError):
+            return None
+        ref = FrameEncoder(message, layout=layout, protect=layout is not None)
+        probe = cls(message, slots, layout)
+        for k in range(2 * _COUNTER_MODULO):
+            vals = samples[k % len(samples)]
+            try:
+                want = ref.encode(dict(zip(slots, vals))).data
+            except EncodeRangeError:
+                continue
+            try:
+                if probe.pack(*vals) != bytes(want):
+                    return None
+            except EncodeRangeError:
+                return None
+        return enc

@@ -15,6 +15,7 @@ check). The daemon only calls :meth:`OutputRoute.deliver`.
 from __future__ import annotations
 
 import math
+import random
 from dataclasses import dataclass
 from typing import Callable
 
@@ -23,7 +24,7 @@ from cantools.database.can import Message
 
 from railcal.codec.dbcload import J1939_PGN_MASK, DbcSet
 from railcal.codec.e2e import compute_crc, layout_from_message
-from railcal.codec.outputs import FrameEncoder
+from railcal.codec.outputs import FrameEncoder, SlotEncoder
 from railcal.errors import ConfigError
 
 
@@ -165,6 +166,10 @@ class MessageRoute(OutputRoute):
                 raise ConfigError(f"output.e2e: {exc}") from None
         self.encoder = FrameEncoder(message, data_id, layout=layout, protect=self.e2e)
         self._layout = layout
+        self._slots = tuple(s for s in (theta_signal, cell_signal, valid_signal, cycle_ref_signal) if s is not None)
+        self.fast = SlotEncoder.build(message, self._slots, layout if self.e2e else None,
+                                      self._samples(tsig, bounds))
+        """the per-cycle encoder (None: :attr:`encoder` and a signal dict, for layouts it does not model)"""
         fid = message.frame_id
         if source_address is not None:
             if not message.is_extended_frame:
@@ -178,11 +183,40 @@ class MessageRoute(OutputRoute):
     def sent_ids(self) -> set[tuple[int, bool]]:
         return {(self.frame_id, self.extended)}
 
+    def _samples(self, tsig, bounds: tuple[float, float]) -> list[tuple[float, ...]]:
+        """Slot value tuples on which the slot encoder must equal the reference encoder."""
+        rng = random.Random(0x3A0)
+        out = []
+        for k in range(40):
+            theta = bounds[0] + (bounds[1] - bounds[0]) * (k % 3 / 2 if k < 3 else rng.random())
+            vals: list[float] = [self._quantise(self.form.to_signal(theta))]
+            if self.cell_signal:
+                vals.append(min(k, 255) if k < 3 else rng.randrange(0, 256))
+            if self.valid_signal:
+                vals.append(k % 2)
+            if self.cycle_ref_signal:
+                vals.append(rng.randrange(0, self._ref_mask + 1))
+            out.append(tuple(vals))
+        return out
+
     def encode(self, theta: float, cell: int, valid: bool = True, cycle_ref: int | None = None) -> list[can.Message]:
         lo, hi = self.bounds
         if not (math.isfinite(theta) and lo <= theta <= hi):
             self.refused += 1
             theta, valid = 1.0, False  # never send a wild theta: nominal injector, marked invalid
+        fast = self.fast
+        if fast is not None:
+            r = self._resolution
+            v = self.form.scale * theta + self.form.offset
+            vals: list[float] = [round(v / r) * r if r else v]
+            if self.cell_signal:
+                vals.append(min(max(cell, 0), 255))
+            if self.valid_signal:
+                vals.append(1 if valid else 0)
+            if self.cycle_ref_signal:
+                vals.append(0 if cycle_ref is None else cycle_ref & self._ref_mask)
+            return [can.Message(arbitration_id=self.frame_id, is_extended_id=self.extended,
+                                data=fast.pack(*vals), is_fd=False)]
         values: dict[str, float | int] = {self.theta_signal: self._quantise(self.form.to_signal(theta))}
         if self.cell_signal:
             values[self.cell_signal] = min(max(cell, 0), 255)

@@ -85,3 +85,53 @@ def test_frame_encoder_refuses_unknown_signals_like_cantools():
     enc = FrameEncoder(BENCH.get_message_by_name("RC_Status"))
     with pytest.raises(EncodeRangeError, match="no signal Typo"):
         enc.encode({"LearnState": 1, "Typo": 3})
+
+
+# SlotEncoder: the per-cycle encoder of the theta routes, against FrameEncoder (dict + FastPacker
+# or cantools, then E2EProtector) frame by frame, so counters and CRCs must agree over many frames.
+
+from railcal.codec.e2e import layout_from_message  # noqa: E402
+from railcal.codec.outputs import SlotEncoder  # noqa: E402
+
+
+def slot_cases():
+    th = BENCH.get_message_by_name("RC_Theta")
+    return [(th, ("Theta", "Cell", "ThetaValid", "CycleRef"), layout_from_message(th)),
+            (th, ("Theta",), layout_from_message(th)),  # cell/valid/ref left at 0
+            (th, ("Theta", "Cell"), None),  # E2E off: counter and CRC sent as zeros
+            (OTHER.get_message_by_name("CAL_FuelCorr"), tuple(s.name for s in
+             OTHER.get_message_by_name("CAL_FuelCorr").signals if s.byte_order == "little_endian")[:2], None)]
+
+
+@pytest.mark.parametrize("message,slots,layout", slot_cases(), ids=lambda x: getattr(x, "name", None) or str(x)[:20])
+@settings(max_examples=60, deadline=None)
+@given(data=st.data())
+def test_slot_encoder_equals_the_frame_encoder_frame_by_frame(message, slots, layout, data):
+    grid = values_for(message)
+    samples = [tuple(data.draw(grid)[s] for s in slots) for _ in range(3)]
+    enc = SlotEncoder.build(message, slots, layout, samples)
+    assert enc is not None
+    ref = FrameEncoder(message, layout=layout, protect=layout is not None)
+    for _ in range(20):  # more than one E2E counter period
+        vals = data.draw(grid)
+        got = enc.pack(*(vals[s] for s in slots))
+        assert got == bytes(ref.encode({s: vals[s] for s in slots}).data)
+
+
+def test_slot_encoder_refuses_what_the_frame_encoder_refuses():
+    th = BENCH.get_message_by_name("RC_Theta")
+    slots = ("Theta", "Cell", "ThetaValid", "CycleRef")
+    enc = SlotEncoder(th, slots, layout_from_message(th))
+    ref = FrameEncoder(th)
+    for bad in ((math.nan, 0, 1, 0), (7.0, 0, 1, 0), (1.0, 256, 1, 0), (1.0, -1, 1, 0), (1.0, 0, 2, 0),
+                (1.0, 0, 1, 300), (math.inf, 0, 1, 0)):
+        with pytest.raises(EncodeRangeError):
+            ref.encode(dict(zip(slots, bad)))
+        with pytest.raises(EncodeRangeError):
+            enc.pack(*bad)
+
+
+def test_slot_encoder_is_not_built_for_a_big_endian_slot():
+    m = OTHER.get_message_by_name("EMS_FuelSystem")
+    big = next(s.name for s in m.signals if s.byte_order == "big_endian")
+    assert SlotEncoder.build(m, (big,), None, [(0,)]) is None

@@ -92,3 +92,24 @@ def test_ecu_message_route_needs_its_message_named():
     # and carries no bench-frame defaults
     o = OutputSection(route="ecu-message", theta_message="INJ_TRIM", theta_signal="InjQtyTrim")
     assert (o.cell_signal, o.valid_signal, o.cycle_ref_signal) == (None, None, None)
+
+
+@pytest.mark.parametrize("which", ["bench", "trim"])
+def test_the_per_cycle_encoder_sends_what_the_reference_encoder_sends(which):
+    """MessageRoute.fast (railcal.codec.outputs.SlotEncoder) against the signal-dict FrameEncoder
+    path, frame by frame (the E2E counter runs in both), wild thetas and missing cycle refs included."""
+    import random
+
+    def make():
+        return (build_route(OutputSection(), DbcSet.load([bench_dbc_path()]), BOUNDS) if which == "bench"
+                else trim_route())
+    fast, ref = make(), make()
+    ref.fast = None
+    assert fast.fast is not None
+    rng = random.Random(7)
+    for i in range(3000):
+        theta = math.nan if i % 97 == 0 else rng.uniform(0.7, 1.35)
+        args = (theta, rng.randrange(0, 40), rng.random() < 0.9, None if i % 11 == 0 else rng.randrange(0, 70000))
+        (a,), (b,) = fast.encode(*args), ref.encode(*args)
+        assert (a.arbitration_id, a.is_extended_id, bytes(a.data)) == (b.arbitration_id, b.is_extended_id, bytes(b.data))
+    assert fast.refused == ref.refused > 0
