@@ -12,11 +12,13 @@ import typer
 from railcal import logs
 from railcal.cli.common import (JsonFile, JsonFlag, boundary, console, fail, json_text, load_scenario_arg, print_json,
                                 summary_table, parse_cycle_window, LateShare, Fallback)
+from railcal.config import BusSection
+from railcal.diag import open_bus
 from railcal.diag.records import check_format, ecu_rows, ecu_start, write_record
+from railcal.errors import BusError
 from railcal.fileio import StagedOutputs
-from railcal.sim.ecu import EcuRecord, EcuSimulator
-from railcal.sim.metrics import fuel_summary
-from railcal.sim.report import fuel_rows, never_as_none
+from railcal.sim.ecu import EcuSimulator, parse_mutes, parse_xcp_mute
+from railcal.sim.report import fuel_rows
 
 @boundary
 def command(
@@ -46,16 +48,11 @@ def command(
     """
     logs.setup("info")
     scn = load_scenario_arg(scenario)
+    mute_at = parse_xcp_mute(xcp_mute)
+    if mute_at is not None and not xcp:
+        fail("--xcp-mute needs --xcp")
+    mutes = parse_mutes(mute)
     slave = None
-    mute_at = None
-    if xcp_mute:
-        if not xcp:
-            fail("--xcp-mute needs --xcp")
-        try:
-            c, sec = xcp_mute.split(":")
-            mute_at = (int(c), float(sec))
-        except ValueError:
-            fail(f"--xcp-mute: expected CYCLE:SECONDS, got {xcp_mute!r}")
     if xcp:
         from railcal.sim.xcp_slave import XcpSlave
         from railcal.xcp.settings import XcpSection, load_a2l
@@ -65,23 +62,15 @@ def command(
             slave = XcpSlave(a2l, interface, channel, fallback_timeout_s=xcp_fallback_ms / 1000.0).start()
         except (can.CanError, OSError, ValueError) as exc:
             fail(f"cannot open {interface}:{channel} for XCP: {exc}")
-    mutes = {}
-    for item in mute or []:
-        try:
-            name, rng = item.split("@")
-            first, last = (int(x) for x in rng.split("-"))
-        except ValueError:
-            fail(f"--mute: expected MESSAGE@FIRST-LAST, got {item!r}")
-        mutes[name] = (first, last)
     check_format(csv_out)
     with StagedOutputs(csv_out, json_file) as out:
         try:
             # like a real ECU, listen only to RC_Theta (kernel filter on socketcan)
-            bus = can.Bus(interface=interface, channel=channel, can_filters=EcuSimulator.receive_filters())
-        except (can.CanError, OSError, ValueError, ImportError) as exc:
+            bus = open_bus(BusSection(interface=interface, channel=channel), EcuSimulator.receive_filters())
+        except BusError:
             if slave is not None:
                 slave.stop()
-            fail(f"cannot open {interface}:{channel}: {exc}")
+            raise
         try:
             sim = EcuSimulator(scn, bus, speed=speed, theta_timeout_s=theta_timeout_ms / 1000.0,
                                lockstep_s=lockstep_ms / 1000.0, mute=mutes, late_share=late_share,
@@ -103,7 +92,7 @@ def command(
             if slave is not None:
                 slave.stop()
         out.write(csv_out, lambda p: write_record(p, "ecu-sim", ecu_rows(rec), ecu_start(rec)))
-        summary = _summary(scn, rec) if rec.actual_mg else {"cycles": 0, "frames_tx": rec.frames_tx}
+        summary = rec.summary(scn)
         if slave is not None:
             summary.update({"xcp_downloads": slave.stats.commands["DOWNLOAD"], "xcp_fallbacks": slave.stats.fallbacks,
                             "xcp_connects": slave.stats.connects, "xcp_dropped_muted": slave.stats.dropped_muted})
@@ -118,13 +107,3 @@ def command(
         ]
         console.print(summary_table(f"ecu-sim {scn.name} on {interface}:{channel}: {summary['cycles']} cycles", rows))
 
-
-def _summary(scn, rec: EcuRecord) -> dict:
-    import numpy as np
-
-    act = max(1, min(scn.activation_cycle, len(rec.actual_mg) - 1))
-    s = fuel_summary(np.array(rec.desired_mg), np.array(rec.actual_mg), act)
-    s.update({"scenario": scn.name, "cycles": len(rec.actual_mg), "theta_final": rec.theta[-1],
-              "frames_tx": rec.frames_tx, "theta_rx": rec.theta_rx, "theta_rejected": rec.theta_rejected,
-              "fallbacks": rec.fallbacks, "theta_source_final": rec.source[-1]})
-    return never_as_none(s)

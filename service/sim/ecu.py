@@ -27,6 +27,7 @@ import numpy as np
 from railcal.codec.dbcload import DbcSet
 from railcal.codec.e2e import E2EChecker, E2EProtector, E2EStatus, layout_from_message
 from railcal.codec.routes import MessageRoute, OutputRoute
+from railcal.errors import ConfigError
 from railcal.numerics.o2model import o2_to_lambda
 from railcal.numerics.plant import EnginePlant, SensorModel
 from railcal.scenario import OperatingPoint, Scenario
@@ -69,6 +70,57 @@ class EcuRecord:
     theta_rejected: int = 0
     fallbacks: int = 0
     rx_errors: int = 0
+
+
+    def summary(self, scn: Scenario) -> dict:
+        """Fuel figures of the cycles played (:func:`railcal.sim.metrics.fuel_summary`, activation
+        from the scenario) and the frame counts; ``{"cycles": 0, ...}`` when none was played."""
+        from railcal.sim.metrics import fuel_summary
+        from railcal.sim.report import never_as_none
+
+        if not self.actual_mg:
+            return {"cycles": 0, "frames_tx": self.frames_tx}
+        act = max(1, min(scn.activation_cycle, len(self.actual_mg) - 1))
+        s = fuel_summary(np.array(self.desired_mg), np.array(self.actual_mg), act)
+        s.update({"scenario": scn.name, "cycles": len(self.actual_mg), "theta_final": self.theta[-1],
+                  "frames_tx": self.frames_tx, "theta_rx": self.theta_rx, "theta_rejected": self.theta_rejected,
+                  "fallbacks": self.fallbacks, "theta_source_final": self.source[-1]})
+        return never_as_none(s)
+
+
+def parse_mutes(specs: list[str] | None) -> dict[str, tuple[int, int]]:
+    """``--mute MESSAGE@FIRST-LAST`` fault injections -> {message: (first, last)} engine cycles.
+
+    :raises ConfigError: a spec not of that form, or FIRST > LAST.
+    """
+    out: dict[str, tuple[int, int]] = {}
+    for item in specs or []:
+        try:
+            name, rng = item.split("@")
+            first, last = (int(x) for x in rng.split("-"))
+        except ValueError:
+            raise ConfigError(f"--mute: expected MESSAGE@FIRST-LAST, got {item!r}") from None
+        if not (name and 0 <= first <= last):
+            raise ConfigError(f"--mute: need a message name and 0 <= FIRST <= LAST, got {item!r}")
+        out[name] = (first, last)
+    return out
+
+
+def parse_xcp_mute(spec: str | None) -> tuple[int, float] | None:
+    """``--xcp-mute CYCLE:SECONDS``: the XCP slave falls silent at that engine cycle for that long.
+
+    :raises ConfigError: not of that form, or a negative cycle or duration.
+    """
+    if spec is None:
+        return None
+    try:
+        c, sec = spec.split(":")
+        at = (int(c), float(sec))
+    except ValueError:
+        raise ConfigError(f"--xcp-mute: expected CYCLE:SECONDS, got {spec!r}") from None
+    if at[0] < 0 or not (0 <= at[1] < math.inf):
+        raise ConfigError(f"--xcp-mute: need CYCLE >= 0 and 0 <= SECONDS, got {spec!r}")
+    return at
 
 
 class EcuSimulator:
