@@ -17,7 +17,6 @@ import math
 import threading
 import time
 from dataclasses import dataclass, field
-from importlib import resources
 from pathlib import Path
 
 import can
@@ -28,6 +27,7 @@ from railcal.codec.dbcload import DbcSet
 from railcal.codec.e2e import E2EChecker, E2EProtector, E2EStatus, layout_from_message
 from railcal.codec.routes import MessageRoute, OutputRoute
 from railcal.errors import ConfigError
+from railcal.shipped import shipped_file
 from railcal.numerics.o2model import o2_to_lambda
 from railcal.numerics.plant import EnginePlant, SensorModel
 from railcal.scenario import OperatingPoint, Scenario
@@ -39,7 +39,8 @@ SENDS = ("ECU_Engine", "ECU_Rail", "ECU_Intake", "ECU_Injection", "ECU_Exhaust",
 
 
 def bench_dbc_path() -> Path:
-    return Path(str(resources.files("railcal.dbc") / "railcal.dbc"))
+    """The shipped bench DBC (``dbc/railcal.dbc``)."""
+    return shipped_file("railcal.dbc")
 
 
 ACCEPT_BOUNDS = (0.5, 2.0)

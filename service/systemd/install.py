@@ -21,10 +21,11 @@ import stat
 import sys
 import tomllib
 from dataclasses import dataclass, field
-from importlib import metadata, resources
+from importlib import metadata
 from pathlib import Path, PurePosixPath
 
 from railcal.errors import ConfigError
+from railcal.shipped import shipped_file
 
 UNIT_TEMPLATE = "railcal@.service"
 NETWORK_TEMPLATE = "80-railcal.network"
@@ -331,7 +332,7 @@ def render_unit(executable: str, documentation: list[str] | None = None, root: P
     docs = documentation_uris(root) if documentation is None else documentation
     # Documentation= expands %specifiers; percent-encoded URIs need %% (systemd.unit(5), Specifiers)
     doc_line = " ".join(d.replace("%", "%%") for d in docs if not _CONTROL.search(d) and " " not in d)
-    text = (resources.files("railcal.systemd") / UNIT_TEMPLATE).read_text()
+    text = shipped_file(UNIT_TEMPLATE, "railcal.systemd").read_text()
     if doc_line:
         text = text.replace("@DOCS@", doc_line)
     else:
@@ -343,7 +344,7 @@ def render_network(channel: str, bitrate: int) -> str:
     """``80-railcal-CHANNEL.network``: systemd-networkd sets ``BitRate=`` and brings the link up."""
     validate_channel(channel)
     validate_bitrate(bitrate)
-    text = (resources.files("railcal.systemd") / NETWORK_TEMPLATE).read_text()
+    text = shipped_file(NETWORK_TEMPLATE, "railcal.systemd").read_text()
     return text.replace("@CHANNEL@", channel).replace("@BITRATE@", str(bitrate))
 
 
@@ -379,7 +380,7 @@ def render_config(channel: str, bitrate: int, template: str | None = None) -> st
     """
     validate_channel(channel)
     validate_bitrate(bitrate)
-    text = template if template is not None else (resources.files("railcal.dbc") / CONFIG_TEMPLATE).read_text()
+    text = template if template is not None else shipped_file(CONFIG_TEMPLATE).read_text()
     state = str(state_directory(channel))
     text = _set_key(text, "bus", "interface", '"socketcan"')
     text = _set_key(text, "bus", "channel", _toml_string(channel))
