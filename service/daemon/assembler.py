@@ -19,6 +19,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from railcal.errors import ConfigError
+from railcal.numerics.timebase import cycle_time_s
 
 DEFAULT_MAX_JUMP = 64
 """Largest forward counter step taken as missed cycles (capped below half the wrap)."""
@@ -163,12 +164,12 @@ class CycleAssembler:
         if rpm is None or not rpm > 0:
             return None
         if self._next_boundary is None:
-            self._next_boundary = now + 120.0 / rpm
+            self._next_boundary = now + cycle_time_s(rpm)
             return None
         if now < self._next_boundary:
             return None
         missed = 0
-        period = 120.0 / rpm
+        period = cycle_time_s(rpm)
         boundary = self._next_boundary
         while now >= boundary + period:  # more than one period passed: count the skipped cycles
             boundary += period

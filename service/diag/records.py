@@ -41,6 +41,7 @@ from railcal import __version__
 from railcal.codec.status import Freeze
 from railcal.diag.mf4 import EPOCH_2000, is_mf4, require_mdf
 from railcal.errors import ConfigError
+from railcal.numerics.timebase import cycle_time_s
 
 SCHEMA = 1
 TAG = "railcal cycle record"
@@ -194,7 +195,7 @@ def cycle_row(res: Any, sample: Any, t0: float) -> dict[str, Any]:
 def cycle_times(rpm: np.ndarray) -> np.ndarray:
     """Start time of each cycle (s from the first), from the speed: a four-stroke cycle lasts 120/rpm s."""
     rpm = np.asarray(rpm, dtype=float)
-    return np.concatenate(([0.0], np.cumsum(120.0 / rpm)[:-1])) if len(rpm) else np.zeros(0)
+    return np.concatenate(([0.0], np.cumsum(cycle_time_s(rpm))[:-1])) if len(rpm) else np.zeros(0)
 
 
 def trace_rows(trace: Any) -> list[dict[str, Any]]:

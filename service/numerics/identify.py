@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from railcal.errors import RecordingError
+from railcal.numerics.timebase import cycle_time_s
 
 
 @dataclass
@@ -104,7 +105,7 @@ def identify_sensor_dynamics(predicted: np.ndarray, measured: np.ndarray, speed_
     if not ok_rpm.any():
         raise RecordingError("no finite, positive engine speed in the recording")
     rpm = np.where(ok_rpm, rpm, np.nanmedian(rpm[ok_rpm]))
-    cycle_s = 120.0 / rpm
+    cycle_s = cycle_time_s(rpm)
     # hold the last finite prediction over gaps: the filter needs a continuous input
     good_x = np.isfinite(x)
     if good_x.sum() < 30:

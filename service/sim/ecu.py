@@ -27,10 +27,11 @@ from railcal.codec.dbcload import DbcSet
 from railcal.codec.e2e import E2EChecker, E2EProtector, E2EStatus, layout_from_message
 from railcal.codec.routes import MessageRoute, OutputRoute
 from railcal.errors import ConfigError
-from railcal.shipped import shipped_file
 from railcal.numerics.o2model import o2_to_lambda
 from railcal.numerics.plant import EnginePlant, SensorModel
+from railcal.numerics.timebase import cycle_time_s, lag_pole
 from railcal.scenario import OperatingPoint, Scenario
+from railcal.shipped import shipped_file
 
 log = logging.getLogger("railcal.ecu_sim")
 
@@ -393,14 +394,14 @@ class EcuSimulator:
         self.plant.initialise(p0.intake_pressure_pa, p0.intake_temp_k, p0.exhaust_pressure_pa, p0.exhaust_temp_k,
                               p0.speed_rpm, p0.volumetric_efficiency, p0.egr_fraction, p0.desired_fuel_mg * 1e-6)
         ls = self.scn.lambda_sensor
-        pole = math.exp(-(120.0 / p0.speed_rpm) / ls.lag_s) if ls.lag_s > 0 else 0.0
+        pole = lag_pole(ls.lag_s, cycle_time_s(p0.speed_rpm))
         self.sensor = SensorModel(self.plant.o2.f_e, ls.delay_cycles, pole, ls.bias, ls.noise_sigma, self.rng)
 
     def cycle_unpaced(self, k: int, t0: float) -> float:
         """One engine cycle as fast as possible (no real-time pacing, no theta reception): every
         message once, then the injection. Returns the cycle length (s). For fuzzing and benchmarks."""
         self.cycle = k
-        cycle_s = 120.0 / self.point(k).speed_rpm
+        cycle_s = cycle_time_s(self.point(k).speed_rpm)
         for name in ("LAMBDA_Status", "ECU_Engine") + tuple(n for n in SENDS if n not in ("LAMBDA_Status", "ECU_Engine")):
             self.send(name)
         self._inject_and_burn(k, t0, cycle_s)
@@ -438,7 +439,7 @@ class EcuSimulator:
                     break
                 self.cycle = k
                 t_cycle0 = t
-                cycle_s = 120.0 / self.point(k).speed_rpm
+                cycle_s = cycle_time_s(self.point(k).speed_rpm)
                 self._drain(t)  # a repeat the daemon sent before this close is not this cycle's answer
                 self.send("LAMBDA_Status")  # the exhaust O2 of cycle k, then the counter that closes it
                 self.send("ECU_Engine")
