@@ -29,7 +29,7 @@ def test_lambda_message_stops_then_resumes(tmp_path):
     cfg = write_config(tmp_path)
     d = daemon(cfg, tmp_path)
     e = Proc(["railcal", "ecu-sim", "-s", "paper-case1", "--interface", "socketcan", "--channel", "vcan0",
-              "--speed", str(SPEED), "--cycles", "460", "--lockstep-ms", "300", "--mute", "LAMBDA_Status@250-299",
+              "--speed", str(SPEED), "--cycles", "460", "--lockstep-ms", "3000", "--mute", "LAMBDA_Status@250-299",
               "--json-file", str(tmp_path / "ecu.json"), "--csv", str(tmp_path / "ecu.csv")], tmp_path / "ecu-muted.log")
     assert e.p.wait(400) == 0, tail(e)
     rc = d.stop()

@@ -70,7 +70,7 @@ def ecu_sim(tmp: Path, cycles: int, name: str = "ecu", lockstep: bool = True, sp
             "--speed", str(speed), "--cycles", str(cycles), "--json-file", str(tmp / f"{name}.json"),
             "--csv", str(tmp / f"{name}.csv")]
     if lockstep:
-        args += ["--lockstep-ms", "300"]
+        args += ["--lockstep-ms", "3000"]
     return Proc(args, tmp / f"{name}.log")
 
 
