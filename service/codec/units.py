@@ -44,16 +44,21 @@ class Linear(NamedTuple):
 
 
 _UNITS: dict[str, tuple[str, Linear]] = {}
+_SPELLING: dict[str, str] = {}
+
+PER_STROKE = ("/st", "/str", "/stroke", "/cyl", "/hub")
+"""Suffixes of a fuel quantity per stroke of one cylinder (all its injections); ``Hub`` is German."""
 
 
 def _add(dimension: str, conv: Linear, *names: str) -> None:
     for n in names:
         _UNITS[n.lower()] = (dimension, conv)
+        _SPELLING.setdefault(n.lower(), n)
 
 
 def _per_stroke(*bases: str) -> tuple[str, ...]:
-    """``mm3`` -> ``mm3/st``, ``mm3/str``, ``mm3/stroke``, ``mm3/cyl``, ``mm3/hub`` (per stroke of one cylinder, all its injections)."""
-    return tuple(f"{b}{s}" for b in bases for s in ("/st", "/str", "/stroke", "/cyl", "/hub"))
+    """``mm3`` -> ``mm3/st``, ``mm3/str``, ``mm3/stroke``, ``mm3/cyl``, ``mm3/hub``."""
+    return tuple(f"{b}{s}" for b in bases for s in PER_STROKE)
 
 
 _add("pressure", Linear(1.0), "Pa")
@@ -80,6 +85,14 @@ _add("time", Linear(1e-6), "us", "µs")
 _add("count", Linear(1.0), "", "cycles", "count", "counts", "enum")
 
 DIMENSIONS = {"pressure", "temperature", "mass", "volume", "speed", "ratio", "time", "count"}
+
+
+def unit_names() -> dict[str, list[str]]:
+    """The known unit names by dimension, as first spelled in the table (matching is case-insensitive)."""
+    out: dict[str, list[str]] = {}
+    for key, (dim, _) in _UNITS.items():
+        out.setdefault(dim, []).append(_SPELLING[key])
+    return out
 
 
 def lookup(unit: str) -> tuple[str, Linear]:
