@@ -23,11 +23,15 @@ def command(
     json_flag: Annotated[bool, typer.Option("--json", help="no live view: print the final snapshot as JSON on stdout")] = False,
     json_file: JsonFile = None,
     refresh: Annotated[float, typer.Option(min=0.05, help="refresh period of the live view, s")] = 0.25,
+    trend: Annotated[int, typer.Option(min=0, max=10000, help="trend lines over the last N engine cycles "
+                                                              "(0: none); --json lists them")] = 40,
 ) -> None:
     """Live view of the bus as railcal sees it.
 
     Inputs (DBC unit and SI, age, rate), measured vs predicted exhaust O2, theta, learning state, why
-    learning is frozen, rejected frames by reason. Exit 1 if no frame was received at all.
+    learning is frozen, rejected frames by reason, and trend lines of theta, the O2 error, the fuel
+    error it implies and the measured O2 and lambda over the last --trend engine cycles. Exit 1 if no
+    frame was received at all.
     """
     if instance:
         from railcal.systemd.install import instance_config
@@ -37,7 +41,7 @@ def command(
         fail("give --config FILE or --instance NAME (railcal@NAME)")
     cfg = load_daemon_config(config)
     bus_cfg = bus_section(cfg, interface, channel)
-    state = MonitorState(cfg, config.parent)
+    state = MonitorState(cfg, config.parent, trend_cycles=trend)
     stop = threading.Event()
     title = f"railcal monitor {bus_cfg.interface}:{bus_cfg.channel}"
     bus = open_bus(bus_cfg)

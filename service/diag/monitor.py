@@ -6,6 +6,15 @@ for ``rich.live.Live``. The inputs go through railcal's own ``InputCodec`` (E2E,
 checks), so a value shown here is a value the daemon would accept, and every refusal is counted by
 reason. The daemon's side comes from its ``RC_Theta`` and ``RC_Status`` frames:
 predicted O2 = measured O2 - ``RC_Status.LastError``, frozen-because = ``FreezeReason`` bits.
+
+Trend lines: at every engine cycle the input chain closes, :class:`Trends` keeps theta (the last
+``RC_Theta``), the O2 error e (the last ``RC_Status.LastError``), the fuel error it stands for and
+the measured exhaust O2 and lambda, over the last N cycles; :func:`sparkline` draws them. The fuel
+error is the deviation of the delivered from the desired fuel that the error implies, from the
+inverted model (SPEC 5; :func:`railcal.diag.replay.estimate_fuel_kg`):
+delta m_f = -e (m_ic + m_f,des) / lambda_s, with m_ic of eqs (21)-(24) from the cycle's intake
+signals. The error of a cycle shows the fuel of ``1 + model.sensor_delay_cycles`` cycles earlier;
+a trend over many cycles is not shifted for it.
 """
 
 from __future__ import annotations
@@ -18,9 +27,13 @@ from pathlib import Path
 
 import can
 
+from railcal.daemon.assembler import CycleSample
 from railcal.daemon.chain import InputChain
 from railcal.config import INPUTS, DaemonConfig
 from railcal.diag import DaemonFrames
+from railcal.errors import ModelInputError
+from railcal.numerics.constants import LAMBDA_S
+from railcal.numerics.o2model import gas_masses, o2_to_lambda
 
 SI_UNITS = {"speed": "rpm", "mass": "kg", "pressure": "Pa", "temperature": "K", "ratio": "frac (mass)",
             "count": "", "time": "s"}
@@ -53,16 +66,106 @@ class InputView:
         return len(self.times) / span if span > 1e-3 else 0.0
 
 
+SPARK_BLOCKS = "▁▂▃▄▅▆▇█"
+
+
+def sparkline(values, width: int | None = None, lo: float | None = None, hi: float | None = None) -> str:
+    """One character per value, its height in 8 steps between ``lo`` and ``hi`` (default: the finite
+    minimum and maximum); a missing value (None, NaN) is a blank. A constant series is drawn mid-height.
+
+    :param width: draw only the last ``width`` values.
+    """
+    vals = [math.nan if v is None else float(v) for v in values]
+    if width is not None:
+        vals = vals[-width:] if width > 0 else []
+    finite = [v for v in vals if math.isfinite(v)]
+    if not finite:
+        return " " * len(vals)
+    lo = min(finite) if lo is None else lo
+    hi = max(finite) if hi is None else hi
+    top = len(SPARK_BLOCKS) - 1
+    out = []
+    for v in vals:
+        if not math.isfinite(v):
+            out.append(" ")
+        elif hi <= lo:
+            out.append(SPARK_BLOCKS[top // 2])
+        else:
+            out.append(SPARK_BLOCKS[min(max(round((v - lo) / (hi - lo) * top), 0), top)])
+    return "".join(out)
+
+
+TREND_SERIES = {
+    "theta": ("theta", "-", ".4f"),
+    "o2_error": ("O2 error e", "frac", "+.5f"),
+    "fuel_error_mg": ("fuel error", "mg", "+.3f"),
+    "o2_measured": ("O2 measured", "frac", ".4f"),
+    "lambda_measured": ("lambda", "-", ".3f"),
+}
+"""Trend key -> (label, unit, number format); O2 as a mass fraction ("frac"), the fuel error per
+cylinder and cycle."""
+
+
+class Trends:
+    """The last ``cycles`` engine cycles of each :data:`TREND_SERIES` (NaN where unknown).
+
+    :param cycles: how many cycles are kept (0: none).
+    """
+
+    def __init__(self, cfg: DaemonConfig, cycles: int = 40) -> None:
+        self.cycles = cycles
+        self.geom = cfg.engine.to_geometry()
+        self.eta_v = cfg.model.volumetric_efficiency
+        self.series: dict[str, deque] = {k: deque(maxlen=max(cycles, 1)) for k in TREND_SERIES}
+        self.index: deque = deque(maxlen=max(cycles, 1))
+        """railcal's running cycle number of each kept cycle"""
+
+    def fuel_error_kg(self, v: dict[str, float], error: float) -> float:
+        """delta m_f = -e (m_ic + m_f,des) / lambda_s (kg); NaN where the cycle's inputs give no m_ic."""
+        try:
+            m_ic = gas_masses(self.geom, v["intake_pressure"], v["intake_temp"], v["exhaust_pressure"],
+                              v["exhaust_temp"], v["engine_speed"], self.eta_v).m_ic
+        except (KeyError, ModelInputError):
+            return math.nan
+        return -error * (m_ic + v.get("fuel_desired", 0.0)) / LAMBDA_S
+
+    def add(self, sample: CycleSample, theta: float | None, error: float | None) -> None:
+        """One closed cycle with the daemon's last theta and O2 error (None: not seen)."""
+        if self.cycles <= 0:
+            return
+        v = sample.values
+        err = math.nan if error is None or not math.isfinite(error) else error
+        f_e = v.get("exhaust_o2", math.nan) if "exhaust_o2" not in sample.stale else math.nan
+        try:
+            lam = o2_to_lambda(f_e) if math.isfinite(f_e) else math.nan
+        except ModelInputError:  # at or beyond air (fuel cut-off): no finite lambda
+            lam = math.nan
+        values = {"theta": math.nan if theta is None else theta, "o2_error": err,
+                  "fuel_error_mg": self.fuel_error_kg(v, err) * 1e6 if math.isfinite(err) else math.nan,
+                  "o2_measured": f_e, "lambda_measured": lam}
+        self.index.append(sample.index)
+        for k, x in values.items():
+            self.series[k].append(x)
+
+    def snapshot(self) -> dict:
+        """JSON-ready: the cycle numbers and each series (None for unknown)."""
+        return {"cycles": list(self.index),
+                **{k: [x if math.isfinite(x) else None for x in s] for k, s in self.series.items()}}
+
+
 class MonitorState:
     """Everything the monitor shows, updated per frame.
 
     :param cfg: the daemon configuration (inputs, DBC, output messages).
     :param rate_window_s: window of the per-input rate.
+    :param trend_cycles: engine cycles the trend lines cover (0: no trends).
     """
 
-    def __init__(self, cfg: DaemonConfig, base_dir: Path | None = None, rate_window_s: float = 2.0) -> None:
+    def __init__(self, cfg: DaemonConfig, base_dir: Path | None = None, rate_window_s: float = 2.0,
+                 trend_cycles: int = 40) -> None:
         self.cfg = cfg
-        self.chain = InputChain(cfg, base_dir, learner=False)
+        self.trends = Trends(cfg, trend_cycles)
+        self.chain = InputChain(cfg, base_dir, learner=False, on_cycle=self._cycle)
         self.codec = self.chain.codec
         self.daemon = DaemonFrames.from_config(cfg, self.codec.dbcs)
         self.window = rate_window_s
@@ -95,6 +198,7 @@ class MonitorState:
         if self.daemon.feed(msg, t) is not None:
             return
         accepted = self.chain.feed(msg)
+        self.chain.tick(msg.timestamp)  # speed-delimited cycles (no-op with a cycle counter)
         if not accepted:
             return
         dec = self.codec.lookup(msg.arbitration_id, msg.is_extended_id)
@@ -114,6 +218,10 @@ class MonitorState:
             if iv.first_time is None:
                 iv.first_time = t
             iv.times.append(t)
+
+    def _cycle(self, _res, sample: CycleSample) -> None:
+        th, st = self.daemon.theta, self.daemon.status
+        self.trends.add(sample, None if th is None else th.theta, None if st is None else st.last_error)
 
     def snapshot(self, now: float | None = None) -> dict:
         """The current picture; ``now`` defaults to the time of the last frame."""
@@ -156,6 +264,8 @@ class MonitorState:
                               "crc_errors": self.daemon.crc_errors},
             "rejections": {"total": rej.total, "by_reason": dict(sorted(rej.by_reason.items())),
                            "by_input": dict(sorted(rej.by_input.items()))},
+            "engine_cycles": self.chain.cycles,
+            "trend": self.trends.snapshot(),
         }
 
 
@@ -204,6 +314,11 @@ def render(snap: dict, title: str = "railcal monitor"):
     untrusted = [m for m, ok in snap["e2e_trusted"].items() if not ok]
     c.add_row("E2E not trusted", ", ".join(untrusted) or "none", style="red" if untrusted else None)
 
+    parts = [head, t, c]
+    tr = snap.get("trend")
+    if tr and tr["cycles"]:
+        parts.append(trend_table(tr))
+
     r = Table(title=f"rejected frames: {snap['rejections']['total']}", title_justify="left")
     r.add_column("reason")
     r.add_column("count", justify="right")
@@ -211,7 +326,27 @@ def render(snap: dict, title: str = "railcal monitor"):
         r.add_row(reason, str(n))
     for who, n in snap["rejections"]["by_input"].items():
         r.add_row(f"  {who}", str(n), style="dim")
-    return Group(head, t, c, r)
+    return Group(*parts, r)
+
+
+def trend_table(trend: dict, width: int | None = None):
+    """The trend lines of a snapshot's ``trend`` as a rich table: one sparkline per series with its
+    last value and range (the sparkline spans min..max of the window)."""
+    from rich.table import Table
+
+    n = len(trend["cycles"])
+    first, last = trend["cycles"][0], trend["cycles"][-1]
+    t = Table(title=f"trends: last {n} engine cycles ({first}..{last})", title_justify="left")
+    for col, just in (("series", "left"), ("trend", "left"), ("last", "right"), ("min .. max", "right"),
+                      ("unit", "left")):
+        t.add_column(col, justify=just, no_wrap=True)
+    for key, (label, unit, fmt) in TREND_SERIES.items():
+        vals = trend[key]
+        finite = [v for v in vals if v is not None]
+        lastv = next((v for v in reversed(vals) if v is not None), None)
+        rng = f"{format(min(finite), fmt)} .. {format(max(finite), fmt)}" if finite else "–"
+        t.add_row(label, sparkline(vals, width), _v(lastv, fmt), rng, unit)
+    return t
 
 
 def monitor(bus: can.BusABC, state: MonitorState, duration_s: float | None = None, on_refresh=None,
