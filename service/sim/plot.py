@@ -3,13 +3,24 @@
 The image is written to exactly the path given, atomically (:mod:`railcal.fileio`), in the format
 of its suffix (``.png``, ``.pdf``, ``.svg``, any format matplotlib writes); a path without a suffix
 gets PNG under its own name (matplotlib would append ``.png`` and write a different file).
+
+:func:`follow` redraws from a growing record (``railcal plot --follow``): the headless Agg backend
+rewrites the image, atomically, each time the record has grown, until stopped or until the record
+has not grown for a given time.
 """
 
 from __future__ import annotations
 
+import tempfile
+import threading
+import time
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
+
+from railcal.errors import ConfigError
 
 from railcal.fileio import atomic_path
 
@@ -96,3 +107,90 @@ def plot_trace(trace, out: str | Path, title: str = "", activation: int | None =
     """Plot a :class:`railcal.sim.offline.Trace`."""
     plot_arrays(trace.cycle, trace.desired_mg, trace.actual_mg, trace.theta, trace.fe_predicted,
                 trace.fe_measured, out, title, activation)
+
+
+@dataclass
+class FollowResult:
+    """What :func:`follow` did."""
+
+    redraws: int
+    """images written"""
+    reason: str
+    """why it ended: ``"stopped"`` (the stop event, Ctrl-C) or ``"idle"`` (the record stopped growing)"""
+    last: object = None
+    """what the last successful ``redraw`` returned"""
+    error: ConfigError | None = None
+    """the last read failure (a record that was not readable yet), if the last attempt failed"""
+
+
+def _complete_part(path: Path, snapshot: Path) -> int | None:
+    """Copy the complete lines of a growing CSV ``path`` to ``snapshot``; their length in bytes
+    (None: no such file). A row still being written is left out, so it cannot be read torn."""
+    try:
+        with open(path, "rb") as f:
+            data = f.read()
+    except FileNotFoundError:
+        return None
+    end = data.rfind(b"\n") + 1
+    snapshot.write_bytes(data[:end])
+    return end
+
+
+def follow(path: str | Path, redraw: Callable[[Path], object], *, interval_s: float = 2.0, idle_s: float = 300.0,
+           stop: threading.Event | None = None, on_redraw: Callable[[object], None] | None = None) -> FollowResult:
+    """Call ``redraw(file)`` each time the record ``path`` has grown, until ``stop`` is set or it has
+    not grown for ``idle_s`` seconds.
+
+    A CSV is redrawn from its complete lines only (copied to a private snapshot, so the writer is
+    never blocked and a half-written row is never read); an MF4 (written whole by its writer) is
+    read in place whenever its size or modification time changes. A read that fails with
+    :class:`ConfigError` (the record has no rows yet, or a file being replaced) keeps the previous
+    image and is tried again at the next change.
+
+    :param redraw: reads the record at the given path and writes the image; returns anything
+        (passed to ``on_redraw`` and kept in :attr:`FollowResult.last`).
+    :param interval_s: how often the record is looked at, s.
+    :param idle_s: end when the record has not grown for this long, s (0: only ``stop`` ends it).
+        A record that does not exist yet counts as not growing.
+    :raises ConfigError: the record never became readable (the last read failure).
+    """
+    path = Path(path)
+    stop = stop or threading.Event()
+    csv_like = path.suffix.lower() != ".mf4"
+    redraws, last, error = 0, None, None
+    seen = None
+    changed_at = time.monotonic()
+    with tempfile.TemporaryDirectory(prefix="railcal-follow-") as tmp:
+        snapshot = Path(tmp) / path.name
+        while True:
+            if csv_like:
+                size = _complete_part(path, snapshot)
+                sig, source = size, snapshot
+            else:
+                try:
+                    st = path.stat()
+                    sig, source = (st.st_size, st.st_mtime_ns), path
+                except FileNotFoundError:
+                    sig, source = None, path
+            now = time.monotonic()
+            if sig is not None and sig != seen:
+                seen, changed_at = sig, now
+                try:
+                    last = redraw(source)
+                    redraws += 1
+                    error = None
+                    if on_redraw is not None:
+                        on_redraw(last)
+                except ConfigError as exc:
+                    error = exc
+            if idle_s > 0 and now - changed_at >= idle_s:
+                reason = "idle"
+                break
+            if stop.wait(interval_s):
+                reason = "stopped"
+                break
+    if redraws == 0 and error is not None:
+        raise ConfigError(str(error).replace(str(snapshot), str(path))) from None
+    if redraws == 0 and seen is None and reason == "idle":
+        raise ConfigError(f"{path}: file not found (waited {idle_s:g} s for it)")
+    return FollowResult(redraws, reason, last, error)
