@@ -12,7 +12,8 @@ from typing import Annotated, Optional
 import numpy as np
 import typer
 
-from railcal.cli.common import JsonFile, JsonFlag, boundary, check_plot_path, err_console, json_text, print_json, reading
+from railcal.cli.common import (JsonFile, JsonFlag, boundary, check_plot_path, err_console, json_text, print_json, reading,
+                                save_json)
 from railcal.diag.replay import load_run_csv
 from railcal.fileio import StagedOutputs
 from railcal.sim.plot import follow as follow_record
@@ -97,8 +98,6 @@ def _follow(run_csv: Path, output: Path, fmt: str, title: str | None, interval: 
     info = {"csv": str(run_csv), "image": str(output), "format": fmt, "follow": True,
             "redraws": res.redraws if res else None, "ended": res.reason if res else "interrupted",
             **({k: res.last[k] for k in ("rows", "fuel", "activation")} if res and res.last else {})}
-    from railcal.cli.common import save_json
-
     save_json(json_file, info)
     if json_flag:
         print_json(info)
