@@ -13,6 +13,7 @@ import threading
 from contextlib import contextmanager
 
 import can
+from can.typechecking import CanFilters
 
 from railcal.codec.dbcload import DbcSet
 from railcal.codec.routes import OutputRoute, ThetaReport, build_route
@@ -39,7 +40,7 @@ def bus_section(cfg: DaemonConfig, interface: str | None = None, channel: str | 
     return cfg.bus.model_copy(update=upd) if upd else cfg.bus
 
 
-def open_bus(bus: BusSection, can_filters: list[dict] | None = None) -> can.BusABC:
+def open_bus(bus: BusSection, can_filters: CanFilters | None = None) -> can.BusABC:
     """Open a python-can bus for listening, with the same arguments the daemon's bus edge uses.
 
     No kernel filters by default: the tools want every frame on the bus.

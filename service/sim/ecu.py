@@ -17,7 +17,6 @@ import math
 import threading
 import time
 from dataclasses import dataclass, field
-from importlib import resources
 from pathlib import Path
 from typing import Any
 
@@ -29,9 +28,12 @@ from can.typechecking import CanFilter
 from railcal.codec.dbcload import DbcSet
 from railcal.codec.e2e import E2EChecker, E2EProtector, E2EStatus, layout_from_message
 from railcal.codec.routes import MessageRoute, OutputRoute
+from railcal.errors import ConfigError
 from railcal.numerics.o2model import o2_to_lambda
 from railcal.numerics.plant import EnginePlant, SensorModel
+from railcal.numerics.timebase import cycle_time_s, lag_pole
 from railcal.scenario import OperatingPoint, Scenario
+from railcal.shipped import shipped_file
 
 log = logging.getLogger("railcal.ecu_sim")
 
@@ -40,7 +42,8 @@ SENDS = ("ECU_Engine", "ECU_Rail", "ECU_Intake", "ECU_Injection", "ECU_Exhaust",
 
 
 def bench_dbc_path() -> Path:
-    return Path(str(resources.files("railcal.dbc") / "railcal.dbc"))
+    """The shipped bench DBC (``dbc/railcal.dbc``)."""
+    return shipped_file("railcal.dbc")
 
 
 ACCEPT_BOUNDS = (0.5, 2.0)
@@ -71,6 +74,57 @@ class EcuRecord:
     theta_rejected: int = 0
     fallbacks: int = 0
     rx_errors: int = 0
+
+
+    def summary(self, scn: Scenario) -> dict:
+        """Fuel figures of the cycles played (:func:`railcal.sim.metrics.fuel_summary`, activation
+        from the scenario) and the frame counts; ``{"cycles": 0, ...}`` when none was played."""
+        from railcal.sim.metrics import fuel_summary
+        from railcal.sim.report import never_as_none
+
+        if not self.actual_mg:
+            return {"cycles": 0, "frames_tx": self.frames_tx}
+        act = max(1, min(scn.activation_cycle, len(self.actual_mg) - 1))
+        s = fuel_summary(np.array(self.desired_mg), np.array(self.actual_mg), act)
+        s.update({"scenario": scn.name, "cycles": len(self.actual_mg), "theta_final": self.theta[-1],
+                  "frames_tx": self.frames_tx, "theta_rx": self.theta_rx, "theta_rejected": self.theta_rejected,
+                  "fallbacks": self.fallbacks, "theta_source_final": self.source[-1]})
+        return never_as_none(s)
+
+
+def parse_mutes(specs: list[str] | None) -> dict[str, tuple[int, int]]:
+    """``--mute MESSAGE@FIRST-LAST`` fault injections -> {message: (first, last)} engine cycles.
+
+    :raises ConfigError: a spec not of that form, or FIRST > LAST.
+    """
+    out: dict[str, tuple[int, int]] = {}
+    for item in specs or []:
+        try:
+            name, rng = item.split("@")
+            first, last = (int(x) for x in rng.split("-"))
+        except ValueError:
+            raise ConfigError(f"--mute: expected MESSAGE@FIRST-LAST, got {item!r}") from None
+        if not (name and 0 <= first <= last):
+            raise ConfigError(f"--mute: need a message name and 0 <= FIRST <= LAST, got {item!r}")
+        out[name] = (first, last)
+    return out
+
+
+def parse_xcp_mute(spec: str | None) -> tuple[int, float] | None:
+    """``--xcp-mute CYCLE:SECONDS``: the XCP slave falls silent at that engine cycle for that long.
+
+    :raises ConfigError: not of that form, or a negative cycle or duration.
+    """
+    if spec is None:
+        return None
+    try:
+        c, sec = spec.split(":")
+        at = (int(c), float(sec))
+    except ValueError:
+        raise ConfigError(f"--xcp-mute: expected CYCLE:SECONDS, got {spec!r}") from None
+    if at[0] < 0 or not (0 <= at[1] < math.inf):
+        raise ConfigError(f"--xcp-mute: need CYCLE >= 0 and 0 <= SECONDS, got {spec!r}")
+    return at
 
 
 class EcuSimulator:
@@ -344,14 +398,14 @@ class EcuSimulator:
         self.plant.initialise(p0.intake_pressure_pa, p0.intake_temp_k, p0.exhaust_pressure_pa, p0.exhaust_temp_k,
                               p0.speed_rpm, p0.volumetric_efficiency, p0.egr_fraction, p0.desired_fuel_mg * 1e-6)
         ls = self.scn.lambda_sensor
-        pole = math.exp(-(120.0 / p0.speed_rpm) / ls.lag_s) if ls.lag_s > 0 else 0.0
+        pole = lag_pole(ls.lag_s, cycle_time_s(p0.speed_rpm))
         self.sensor = SensorModel(self.plant.o2.f_e, ls.delay_cycles, pole, ls.bias, ls.noise_sigma, self.rng)
 
     def cycle_unpaced(self, k: int, t0: float) -> float:
         """One engine cycle as fast as possible (no real-time pacing, no theta reception): every
         message once, then the injection. Returns the cycle length (s). For fuzzing and benchmarks."""
         self.cycle = k
-        cycle_s = 120.0 / self.point(k).speed_rpm
+        cycle_s = cycle_time_s(self.point(k).speed_rpm)
         first = ("LAMBDA_Status", "ECU_Engine")
         for name in first + tuple(n for n in SENDS if n not in first):
             self.send(name)
@@ -391,7 +445,7 @@ class EcuSimulator:
                     break
                 self.cycle = k
                 t_cycle0 = t
-                cycle_s = 120.0 / self.point(k).speed_rpm
+                cycle_s = cycle_time_s(self.point(k).speed_rpm)
                 self._drain(t)  # a repeat the daemon sent before this close is not this cycle's answer
                 self.send("LAMBDA_Status")  # the exhaust O2 of cycle k, then the counter that closes it
                 self.send("ECU_Engine")
