@@ -22,9 +22,10 @@ import os
 import sys
 import tomllib
 import traceback
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Annotated, Any, Iterator, NoReturn, Optional
+from typing import Annotated, Any, Literal, NoReturn, ParamSpec, TypeVar
 
 import typer
 from rich.console import Console, ConsoleDimensions
@@ -51,13 +52,15 @@ class PipeConsole(Console):
 
     @property
     def size(self) -> ConsoleDimensions:
-        dims = Console.size.fget(self)  # type: ignore[attr-defined]
+        dims = super().size
         if self._width is None and not self.is_terminal and "COLUMNS" not in self._environ:
             return ConsoleDimensions(PIPE_WIDTH, dims.height)
         return dims
 
     @size.setter
     def size(self, new_size: tuple[int, int]) -> None:
+        # super() reads properties but cannot assign them, so the base setter is called directly;
+        # mypy types Console.size read on the class as the property's value, not the property object
         Console.size.fset(self, new_size)  # type: ignore[attr-defined]
 
 
@@ -65,7 +68,7 @@ console = PipeConsole()
 err_console = PipeConsole(stderr=True)
 
 JsonFlag = Annotated[bool, typer.Option("--json", help="print the summary as JSON on stdout instead of the table")]
-JsonFile = Annotated[Optional[Path], typer.Option("--json-file", metavar="PATH",
+JsonFile = Annotated[Path | None, typer.Option("--json-file", metavar="PATH",
                                                   help="also write the summary as JSON to PATH (atomically)")]
 
 _debug = False
@@ -89,7 +92,7 @@ def warn(message: str) -> None:
     typer.echo(f"warning: {message}", err=True)
 
 
-def parse_gains(text: str | None, option: str = "--gains") -> tuple[float, float] | None | str:
+def parse_gains(text: str | None, option: str = "--gains") -> tuple[float, float] | None | Literal["auto"]:
     """``"L,K"`` -> (L, K); ``"auto"`` is returned as is. Errors name ``option``."""
     if text is None:
         return None
@@ -299,7 +302,11 @@ def _check_finite(kwargs: dict) -> None:
                        for k in bad))
 
 
-def boundary(func):
+P = ParamSpec("P")
+R = TypeVar("R")
+
+
+def boundary(func: Callable[P, R]) -> Callable[P, R]:
     """The error boundary of a command: no exception leaves it as a traceback.
 
     Exits (``typer.Exit``) and typer's usage errors pass; everything else becomes one
@@ -310,7 +317,7 @@ def boundary(func):
         return func
 
     @functools.wraps(func)
-    def wrapper(*args, **kwargs):
+    def wrapper(*args: P.args, **kwargs: P.kwargs) -> R:
         try:
             _check_finite(kwargs)
             return func(*args, **kwargs)
@@ -322,7 +329,7 @@ def boundary(func):
                 traceback.print_exception(exc, file=sys.stderr)
             fail(message, code)
 
-    wrapper.railcal_boundary = True  # type: ignore[attr-defined]
+    wrapper.railcal_boundary = True  # type: ignore[attr-defined]  # a marker attribute on a function object
     return wrapper
 
 
@@ -343,6 +350,6 @@ def parse_cycle_window(option: str, text: str | None) -> tuple[int, int] | None:
 LateShare = Annotated[float, typer.Option(min=0.0, max=1.0, help="fault injection: this seeded share of the "
                                           "answers misses the ECU's latch (the injection uses the answer before)")]
 """``--late-share`` of ``demo`` and ``ecu-sim``."""
-Fallback = Annotated[Optional[str], typer.Option(help="fault injection: FIRST-LAST engine cycles in which the "
+Fallback = Annotated[str | None, typer.Option(help="fault injection: FIRST-LAST engine cycles in which the "
                                                 "ECU ignores railcal (theta = 1)")]
 """``--fallback`` of ``demo`` and ``ecu-sim`` (parsed by :func:`parse_cycle_window`)."""

@@ -7,8 +7,17 @@ from typing import Annotated
 
 import typer
 
-from railcal.cli.common import (EXIT_FAIL, JsonFile, JsonFlag, boundary, console, print_json, reading, save_json,
-                                summary_table)
+from railcal.cli.common import (
+    EXIT_FAIL,
+    JsonFile,
+    JsonFlag,
+    boundary,
+    console,
+    print_json,
+    reading,
+    save_json,
+    summary_table,
+)
 from railcal.diag.sensorfit import MIN_R2, identify_record
 
 
@@ -16,7 +25,8 @@ from railcal.diag.sensorfit import MIN_R2, identify_record
 def command(
     recording: Annotated[Path, typer.Argument(help="per-cycle record (.csv or .mf4) of simulate, replay, record or "
                                                    "the daemon's [record] cycles_csv")],
-    period: Annotated[int, typer.Option(help="cycles per iteration N (per-phase offsets absorb the repeating pattern)", min=1)] = 10,
+    period: Annotated[int, typer.Option(
+        help="cycles per iteration N (per-phase offsets absorb the repeating pattern)", min=1)] = 10,
     max_delay: Annotated[int, typer.Option(help="longest transport delay tried, cycles", min=0, max=50)] = 5,
     max_lag: Annotated[float, typer.Option(help="longest lag tried, s", min=0.0, max=5.0)] = 0.5,
     json_flag: JsonFlag = False,

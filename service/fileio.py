@@ -31,10 +31,11 @@ import errno
 import os
 import stat
 import tempfile
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import IO, Callable, Iterator
+from typing import IO, Literal, overload
 
 __all__ = ["StagedOutputs", "atomic_open", "atomic_path", "atomic_write_bytes", "atomic_write_text",
            "temp_suffix"]
@@ -265,16 +266,20 @@ class StagedOutputs:
             self.discard()
             raise
 
-    def __enter__(self) -> "StagedOutputs":
+    def __enter__(self) -> StagedOutputs:
         return self
 
-    def __exit__(self, exc_type, exc, tb) -> bool:
+    def __exit__(self, exc_type, exc, tb) -> Literal[False]:
         if exc_type is None:
             self.commit()
             return False
         self.discard()
         return False
 
+    @overload
+    def path(self, target: str | Path) -> Path: ...
+    @overload
+    def path(self, target: None) -> None: ...
     def path(self, target: str | Path | None) -> Path | None:
         """The temporary path standing for ``target`` (None for None); the caller writes it."""
         if target is None:

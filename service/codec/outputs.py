@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import math
 import random
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from typing import cast
 
 import can
 from cantools.database.can import Message
@@ -12,8 +13,21 @@ from cantools.database.can import Message
 from railcal.codec.e2e import _COUNTER_MODULO, _TABLE, E2ELayout, E2EProtector, layout_from_message
 
 
+def decode_numbers(message: Message, data: bytes) -> dict[str, float]:
+    """``message.decode(data, decode_choices=False)`` typed as what it returns for a message that is
+    not a container: signal name -> number (without ``decode_choices`` no value-table names).
+
+    :raises cantools.database.DecodeError: the data do not decode.
+    """
+    return cast("dict[str, float]", message.decode(data, decode_choices=False))
+
+
 class EncodeRangeError(ValueError):
     """A value outside its signal's physical or raw range (what cantools' strict encode refuses)."""
+
+
+_Field = tuple[str, Callable[[float], int], float, float, int, int, int, int, bool, frozenset[int]]
+"""name, scaled-to-raw, physical min/max, raw min/max, bit mask, shift, little-endian, value-table raws"""
 
 
 class FastPacker:
@@ -26,7 +40,7 @@ class FastPacker:
     def __init__(self, message: Message) -> None:
         n = message.length
         self.length = n
-        self.fields = []
+        self.fields: list[_Field] = []
         for sig in message.signals:
             tol = abs(sig.conversion.scale) * 1e-6  # cantools' own tolerance on the physical range
             lo = sig.minimum - tol if sig.minimum is not None else -math.inf
@@ -39,10 +53,12 @@ class FastPacker:
                 lsb_seq = 8 * (sig.start // 8) + (7 - sig.start % 8) + sig.length - 1
                 shift, le = 8 * n - 1 - lsb_seq, False
             choices = frozenset(sig.conversion.choices or ())  # raw values of the value table: no range check
-            self.fields.append((sig.name, sig.conversion.numeric_scaled_to_raw, lo, hi, raw_lo, raw_hi,
+            # integer-coded signals only (build() refuses float ones): cantools' conversion rounds to int
+            to_raw = cast(Callable[[float], int], sig.conversion.numeric_scaled_to_raw)
+            self.fields.append((sig.name, to_raw, lo, hi, raw_lo, raw_hi,
                                 (1 << sig.length) - 1, shift, le, choices))
 
-    def pack(self, values: dict) -> bytes:
+    def pack(self, values: dict[str, float]) -> bytes:
         le = be = 0
         for name, to_raw, lo, hi, raw_lo, raw_hi, mask, shift, is_le, choices in self.fields:
             v = values[name]
@@ -64,7 +80,7 @@ class FastPacker:
         return bytes(x | y for x, y in zip(le.to_bytes(self.length, "little"), b))
 
     @classmethod
-    def build(cls, message: Message) -> "FastPacker | None":
+    def build(cls, message: Message) -> FastPacker | None:
         if message.is_multiplexed() or getattr(message, "is_container", False) or message.length > 64 \
                 or any(s.is_float or s.conversion.is_float for s in message.signals):
             return None
@@ -125,7 +141,7 @@ class FrameEncoder:
         if not self._names.issuperset(values):  # as cantools' strict encode: no unknown signal
             raise EncodeRangeError(f"{self.message.name} has no signal "
                                    f"{', '.join(sorted(set(values) - self._names))}")
-        data = dict(self._defaults)
+        data: dict[str, float] = dict(self._defaults)
         data.update(values)
         if self.packer is not None:
             payload = bytearray(self.packer.pack(data))
@@ -213,7 +229,7 @@ class SlotEncoder:
 
     @classmethod
     def build(cls, message: Message, slots: Sequence[str], layout: E2ELayout | None,
-              samples: Sequence[Sequence[float]]) -> "SlotEncoder | None":
+              samples: Sequence[Sequence[float]]) -> SlotEncoder | None:
         """The slot encoder, or None where it does not apply or differs from :class:`FrameEncoder`
         on any of ``samples`` (slot value tuples) over two full counter periods."""
         if FastPacker.build(message) is None:

@@ -13,11 +13,19 @@ import threading
 from contextlib import contextmanager
 
 import can
+from can.typechecking import CanFilters
 
 from railcal.codec.dbcload import DbcSet
 from railcal.codec.routes import OutputRoute, ThetaReport, build_route
-from railcal.codec.status import (FAULT_TABLE, FREEZE_TABLE, LEARN_STATES, StatusCodec, StatusReport, describe_faults,
-                                  describe_freeze)
+from railcal.codec.status import (
+    FAULT_TABLE,
+    FREEZE_TABLE,
+    LEARN_STATES,
+    StatusCodec,
+    StatusReport,
+    describe_faults,
+    describe_freeze,
+)
 from railcal.config import BusSection, DaemonConfig
 from railcal.errors import BusError
 
@@ -32,7 +40,7 @@ def bus_section(cfg: DaemonConfig, interface: str | None = None, channel: str | 
     return cfg.bus.model_copy(update=upd) if upd else cfg.bus
 
 
-def open_bus(bus: BusSection, can_filters: list[dict] | None = None) -> can.BusABC:
+def open_bus(bus: BusSection, can_filters: CanFilters | None = None) -> can.BusABC:
     """Open a python-can bus for listening, with the same arguments the daemon's bus edge uses.
 
     No kernel filters by default: the tools want every frame on the bus.
@@ -85,13 +93,14 @@ class DaemonFrames:
         self._theta_ids = route.sent_ids() or {(f["can_id"], f["extended"]) for f in route.receive_filters()}
 
     @classmethod
-    def from_config(cls, cfg: DaemonConfig, dbcs: DbcSet, base_dir=None) -> "DaemonFrames":
+    def from_config(cls, cfg: DaemonConfig, dbcs: DbcSet, base_dir=None) -> DaemonFrames:
         out = cfg.output
         lc = cfg.learning
         if out.route == "xcp":
             from railcal.xcp.route import XcpRoute
             from railcal.xcp.settings import load_a2l
 
+            assert out.xcp is not None  # DaemonConfig's validator requires [output.xcp] for this route
             route: OutputRoute = XcpRoute(load_a2l(out.xcp, base_dir), out.xcp, (lc.theta_min, lc.theta_max))
         else:
             route = build_route(out, dbcs, (lc.theta_min, lc.theta_max))

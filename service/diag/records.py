@@ -30,10 +30,11 @@ import math
 import os
 import re
 import time
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
-from typing import IO, Any, Iterable, Literal, Mapping
+from typing import IO, Any, Literal
 
 import numpy as np
 
@@ -255,7 +256,7 @@ def header_line(producer: str, start_epoch: float | None) -> str:
     """The comment line above the column names (no comma in it: a spreadsheet keeps it in one cell)."""
     parts = [TAG, f"schema={SCHEMA}", f"producer={producer}", f"railcal={__version__}"]
     if start_epoch is not None:
-        iso = datetime.fromtimestamp(start_epoch, timezone.utc).isoformat(timespec="microseconds")
+        iso = datetime.fromtimestamp(start_epoch, UTC).isoformat(timespec="microseconds")
         parts += [f"start_epoch_s={start_epoch:.6f}", f"start={iso}"]
     return "# " + "; ".join(parts)
 
@@ -265,7 +266,7 @@ def parse_header(line: str) -> dict[str, str] | None:
     text = line.strip().lstrip("#").strip().rstrip(",").strip().strip('"')
     if not text.startswith(TAG):
         return None
-    return dict(m.groups() for m in re.finditer(r"(\w+)=([^;]*)", text))
+    return {m.group(1): m.group(2) for m in re.finditer(r"(\w+)=([^;]*)", text)}
 
 
 def _next_free(path: Path) -> Path:
@@ -366,17 +367,19 @@ class RecordWriter:
             return
         if not self._started:
             self._start()
+        f = self._f
+        assert f is not None  # opened by _start()
         self._w.writerow(csv_cells(row))
         if self.flush_s is not None and (now := time.monotonic()) - self._flushed >= self.flush_s:
-            self._f.flush()  # type: ignore[union-attr]
+            f.flush()
             self._flushed = now
-        if self.max_bytes and self._f.tell() > self.max_bytes:  # type: ignore[union-attr]
-            self._f.close()  # type: ignore[union-attr]
+        if self.max_bytes and f.tell() > self.max_bytes:
+            f.close()
             os.replace(self.path, _next_free(self.path))
             self.rotations += 1
             self._open("w")
 
-    def write_all(self, rows: Iterable[Mapping[str, Any]]) -> "RecordWriter":
+    def write_all(self, rows: Iterable[Mapping[str, Any]]) -> RecordWriter:
         for r in rows:
             self.write(r)
         return self
@@ -394,7 +397,7 @@ class RecordWriter:
             self._f.close()
             self._f = None
 
-    def __enter__(self) -> "RecordWriter":
+    def __enter__(self) -> RecordWriter:
         return self
 
     def __exit__(self, exc_type, exc, tb) -> None:
@@ -439,7 +442,7 @@ def _write_mf4(path: Path, producer: str, start_epoch: float | None, cols: dict[
         raise ValueError("every row of an MF4 record needs time_s")
     mdf = MDF(version="4.10")
     if start_epoch is not None:
-        mdf.header.start_time = datetime.fromtimestamp(start_epoch, timezone.utc)
+        mdf.header.start_time = datetime.fromtimestamp(start_epoch, UTC)
     mdf.header.comment = header_line(producer, start_epoch)
     mdf.header.author = f"railcal {__version__}"
     signals = []
@@ -449,8 +452,8 @@ def _write_mf4(path: Path, producer: str, start_epoch: float | None, cols: dict[
         samples = _mf4_array(col, cols[col.name])
         if samples is None:
             continue
-        kw = {"encoding": "utf-8"} if col.kind == "text" else {}
-        signals.append(Signal(samples, t, name=col.name, unit=col.unit, comment=col.doc, **kw))
+        signals.append(Signal(samples, t, name=col.name, unit=col.unit, comment=col.doc,
+                              encoding="utf-8" if col.kind == "text" else None))
     if signals:
         mdf.append(signals, comment=f"{TAG}: one sample per engine cycle ({producer})", acq_name="railcal")
     with open(path, "wb") as f:  # a file object: asammdf would otherwise rename a non-.mf4 path

@@ -21,12 +21,11 @@ from pathlib import Path
 
 import pytest
 import typer
+from conftest import ROOT, subprocess_env
 from typer.testing import CliRunner
 
 import railcal
 from railcal.cli.app import COMMANDS, app
-
-from conftest import ROOT, subprocess_env
 
 DATA = ROOT / "tests" / "data"
 LOG, LOG_CFG = DATA / "demo-case1.blf", DATA / "demo-case1.toml"
@@ -95,7 +94,8 @@ def _cases(files, tmp: Path) -> list[tuple[str, list[str], int]]:
         ("dump-dbc", ["dump-dbc"], 0),
         ("replay", ["replay", str(LOG), "--config", str(LOG_CFG)], 0),
         ("plot", ["plot", str(files["run_csv"]), "-o", str(tmp / "run.png")], 0),
-        ("demo", ["demo", "--cycles", "100", "--speed", "20", "--route", "bench", "--state-dir", str(tmp / "state")], 0),
+        ("demo", ["demo", "--cycles", "100", "--speed", "20", "--route", "bench",
+                  "--state-dir", str(tmp / "state")], 0),
         ("ecu-sim", ["ecu-sim", "--interface", "virtual", "--channel", chan(), "--cycles", "20", "--speed", "50"], 0),
         ("status", ["status", "-c", str(BENCH_TOML), "--interface", "virtual", "--channel", chan(), "--timeout", "0.2",
                     "--state-dir", str(tmp)], 1),

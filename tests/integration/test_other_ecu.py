@@ -12,6 +12,7 @@ from pathlib import Path
 import can
 import cantools
 import pytest
+from conftest import OTHER_DBC, running_daemon, subprocess_env
 from typer.testing import CliRunner
 
 from railcal.cli.app import app
@@ -19,8 +20,6 @@ from railcal.codec.dbcload import J1939_PGN_MASK
 from railcal.codec.inputs import InputCodec
 from railcal.config import load_config
 from railcal.numerics.constants import AFR_ST, LAMBDA_S
-
-from conftest import OTHER_DBC, running_daemon, subprocess_env
 
 COMMON = """\
 dbc = ["builtin:railcal.dbc", "{dbc}"]
@@ -245,7 +244,8 @@ def test_j1939_flag_on_a_later_input_of_the_same_message(tmp_path, other_db):
     text = write_config(tmp_path, "ic1").read_text()
     text = text.replace('[inputs.exhaust_temp]\nvalue = 426.85\nunit = "degC"\n', "")
     text = text.replace("[inputs.intake_pressure]\n",
-                        '[inputs.exhaust_temp]\nmessage = "IC1"\nsignal = "EngExhGasTemp"\n\n[inputs.intake_pressure]\n')
+                        '[inputs.exhaust_temp]\nmessage = "IC1"\nsignal = "EngExhGasTemp"\n\n'
+                        '[inputs.intake_pressure]\n')
     path = tmp_path / "order.toml"
     path.write_text(text)
     cfg = load_config(path)

@@ -12,8 +12,17 @@ import threading
 import pytest
 
 from railcal.daemon.state import (
-    DTHETA_RANGE, OFFSET_LIMIT, SLOTS, LearnedState, StateIdentity, StateStore, decode_state, encode_state, newest,
-    read_generations, set_aside_files,
+    DTHETA_RANGE,
+    OFFSET_LIMIT,
+    SLOTS,
+    LearnedState,
+    StateIdentity,
+    StateStore,
+    decode_state,
+    encode_state,
+    newest,
+    read_generations,
+    set_aside_files,
 )
 from railcal.errors import RailcalError, StateError
 
@@ -347,7 +356,8 @@ BAD_BODIES = {
     "nan saved_at": (base_body(saved_at=float("nan")), "saved_at"),
     "float seq": (base_body(seq=2.5), "seq: integer"),
     "zero cycles": (base_body(cycles_per_iteration=0, cells={}), "cycles_per_iteration: integer >= 1"),
-    "cell outside own grid": (base_body(cells=cells_with("6", [0.0] * N), identity=StateIdentity(N, (1000.0,), (20.0,)).to_dict()),
+    "cell outside own grid": (base_body(cells=cells_with("6", [0.0] * N),
+                                        identity=StateIdentity(N, (1000.0,), (20.0,)).to_dict()),
                               "cell 6: outside its own 2x2 grid of 4 cells"),
     "identity disagrees": (base_body(identity=StateIdentity(20).to_dict()), "differs from its identity's 20"),
     "malformed identity": (base_body(identity={"cycles_per_iteration": 10, "speed_edges_rpm": [2000, 1000]}),

@@ -24,9 +24,9 @@ from pathlib import Path
 import can
 import numpy as np
 import pytest
+from conftest import ECU_SPEED, Capture, daemon_config, running_daemon, wait_until
 from pydantic import model_validator
 
-from conftest import ECU_SPEED, Capture, daemon_config, running_daemon, wait_until
 from railcal.codec.status import Fault, Freeze
 from railcal.config import CellsSection, DaemonConfig, InputSpec, OutputSection, load_config
 from railcal.daemon.chain import InputChain
@@ -70,7 +70,7 @@ else:
         """railcal.config.InputSpec as the integration makes it: XcpInputSpec's keys, input_source's rule."""
 
         @model_validator(mode="after")
-        def _source(self) -> "XcpMappedInputSpec":
+        def _source(self) -> XcpMappedInputSpec:
             input_source(self)
             return self
 
@@ -110,7 +110,8 @@ def a2l(tmp_path_factory):
 def test_a2l(tmp_path_factory):
     """The shipped A2L plus two characteristics no real ECU should have (a read-back and a refusal)."""
     d = tmp_path_factory.mktemp("variant")
-    text = ECU_A2L.read_text().replace('    /begin GROUP InjectorCorrection', EXTRA + '    /begin GROUP InjectorCorrection')
+    group = '    /begin GROUP InjectorCorrection'
+    text = ECU_A2L.read_text().replace(group, EXTRA + group)
     (d / "test-ecu.a2l").write_text(text)
     with A2l(d / "test-ecu.a2l", cache_dir=d / "cache") as a:
         yield a
@@ -159,7 +160,7 @@ def test_value_written_each_cycle_and_the_ecu_applies_it(a2l, channel, slave, xc
         for k in range(30):
             theta = 0.95 + 0.01 * k
             assert route.deliver(theta, 0, True, k, no_frames)
-            assert wait_until(lambda: slave.read_theta() == c.quantize(theta), 5), (k, slave.read_theta())
+            assert wait_until(lambda theta=theta: slave.read_theta() == c.quantize(theta), 5), (k, slave.read_theta())
         assert wait_until(lambda: route.writes == 30, 5)
         assert route.readback_mismatches == 0 and not route.errors and route.refused == 0
         assert route.last_readback[0] == c.quantize(0.95 + 0.29)
@@ -186,7 +187,7 @@ def test_cycle_reference_written_after_theta_for_a_lockstep_ecu(test_a2l, channe
         assert connected(route)
         for k in (1, 2, 255, 256, 300):
             route.deliver(1.0 + 0.001 * (k % 100), 0, True, k, no_frames)
-            assert wait_until(lambda: slave.read_characteristic("Test_CycleRef") == k % 256, 5)
+            assert wait_until(lambda k=k: slave.read_characteristic("Test_CycleRef") == k % 256, 5)
             assert slave.read_theta() == c.quantize(1.0 + 0.001 * (k % 100))  # theta landed first
         route.deliver(1.05, 0, True, None, no_frames)  # no cycle reference (a periodic repeat): theta only
         assert wait_until(lambda: slave.read_theta() == c.quantize(1.05), 5)
@@ -208,7 +209,7 @@ def test_map_cell_follows_the_operating_point(a2l, channel, slave):
             theta = 0.9 + 0.02 * k
             route.deliver(theta, cell, True, k, no_frames)
             written[cell] = c.quantize(theta)
-            assert wait_until(lambda: slave.read_theta(cell) == written[cell], 5)
+            assert wait_until(lambda cell=cell: slave.read_theta(cell) == written[cell], 5)
         assert [slave.read_theta(k) for k in range(16)] == [written.get(k, 1.0) for k in range(16)]
         assert route.freeze_bits() == 0 and route.last_readback_cell == cell_index(MAP_CELLS.speed_edges_rpm,
                                                                                   MAP_CELLS.fuel_edges_mg, 1500, 15)
@@ -258,7 +259,7 @@ def test_readback_mismatch_freezes_with_its_fault(test_a2l, channel, xcp_log):
             good = route.writes
             for _ in range(3):  # the ECU task stopped: three writes read back right clear it
                 route.deliver(1.1, 0, True, None, no_frames)
-                assert wait_until(lambda: route.writes > good, 5)
+                assert wait_until(lambda good=good: route.writes > good, 5)
                 good = route.writes
             assert route.freeze_bits() == 0 and route.fault_bits() == 0
             assert route.readback_mismatches == mismatches
@@ -376,7 +377,8 @@ def test_close_with_the_link_down_leaves_it_to_the_ecu(a2l, channel, slave, xcp_
 # --------------------------------------------------------------------------- seed & key
 
 def test_locked_calibration_is_reported_by_resource(a2l, channel, xcp_log):
-    with XcpSlave(a2l, "virtual", channel, locked=RESOURCE_CALPAG, key_function=lambda s: bytes(b ^ KEY for b in s)) as slave:
+    with XcpSlave(a2l, "virtual", channel, locked=RESOURCE_CALPAG,
+                  key_function=lambda s: bytes(b ^ KEY for b in s)) as slave:
         with xcp_route(a2l, channel) as route:
             assert wait_until(lambda: route.deliver(1.1, 0, True, None, no_frames) is not None
                               and route.link == "locked", 10)
@@ -392,7 +394,8 @@ def test_locked_calibration_is_reported_by_resource(a2l, channel, xcp_log):
 
 def _unlocks(a2l, channel, seed_key: SeedKeySection, base_dir: Path) -> None:
     c = a2l.characteristic("InjCorr_Theta")
-    with XcpSlave(a2l, "virtual", channel, locked=RESOURCE_CALPAG, key_function=lambda s: bytes(b ^ KEY for b in s)) as slave:
+    with XcpSlave(a2l, "virtual", channel, locked=RESOURCE_CALPAG,
+                  key_function=lambda s: bytes(b ^ KEY for b in s)) as slave:
         sec = section(seed_key=seed_key)
         session = XcpSession(a2l, sec, "virtual", channel, base_dir=base_dir)
         route = XcpRoute(a2l, sec, (0.8, 1.25), None, session)
@@ -443,7 +446,7 @@ def test_listeners_decode_theta_from_the_read_back(a2l, channel, slave):
             route.session.master.read_measurement("Eng_Speed")  # an upload of something else
             for cell, theta in plan:
                 route.deliver(theta, cell, True, None, no_frames)
-                assert wait_until(lambda: slave.read_theta(cell) == c.quantize(theta), 5)
+                assert wait_until(lambda cell=cell, theta=theta: slave.read_theta(cell) == c.quantize(theta), 5)
         frames = []
         while (m := bus.recv(timeout=0.2)) is not None:
             frames.append(m)
@@ -613,7 +616,8 @@ def test_daemon_learns_over_xcp_freezes_while_the_ecu_is_mute_and_resumes(scenar
     assert set(np.round(rec.theta, 6)) <= {1.0} | set(np.round(rec.theta, 6)[source == THETA_RAILCAL])
     assert abs(actual[-100:].mean() - 20.0) < 0.2 and source[-1] == THETA_RAILCAL  # learning resumed
     # the mute costs one reconnect; a loaded machine may add a late answer (a timeout) of its own
-    assert counters["xcp_reconnects"] >= 1 and set(counters["xcp_errors_by_code"]) <= {"ERR_TIMEOUT", "OUT_OF_SEQUENCE", "READBACK_MISMATCH"}
+    assert counters["xcp_reconnects"] >= 1
+    assert set(counters["xcp_errors_by_code"]) <= {"ERR_TIMEOUT", "OUT_OF_SEQUENCE", "READBACK_MISMATCH"}
     assert counters["xcp_readback_mismatches"] <= counters["xcp_errors_by_code"].get("OUT_OF_SEQUENCE", 0)
     assert counters["xcp_writes"] >= 1000 and daemon.xcp.session.state == "closed"
     assert slave.read_theta() == 1.0  # the daemon stopped: the neutral value
@@ -632,7 +636,8 @@ def test_wall_time_per_write_and_read_back(a2l, channel, slave):
             t0 = time.perf_counter()
             route.deliver(theta, k % 16, True, k, no_frames)
             deliver_s.append(time.perf_counter() - t0)
-            assert wait_until(lambda: slave.read_theta(k % 16) == c.quantize(theta), 5, poll=0.0005)
+            assert wait_until(lambda k=k, theta=theta: slave.read_theta(k % 16) == c.quantize(theta), 5,
+                              poll=0.0005)
         assert wait_until(lambda: route.writes == 300, 5)  # the last read-back answered
         writes = list(route.write_times_s)
         # 6000 rpm: one theta per 20 ms cycle, for 3 s; the latest per cell is written, none waits behind

@@ -11,7 +11,7 @@ from railcal.sim.metrics import ensemble_figures
 from railcal.sim.offline import design_for_point, ensemble_summary, run_summary, simulate_full, summarise
 
 
-def noisy_case1(**learning) -> "Scenario":
+def noisy_case1(**learning) -> Scenario:
     """Paper case 1 with O2 sensor noise 0.001 (and the gains design told about it), as
     ``railcal simulate --o2-noise 0.001 [--gains auto]``."""
     return load_scenario("paper-case1").updated(lambda_sensor={"noise_sigma": 0.001},
@@ -165,7 +165,8 @@ def test_readme_beyond_the_paper_figures(case1_auto_noisy):
     assert (s["auto_gains"]["0"]["L"], s["auto_gains"]["0"]["K"]) == (-6.0, 4.0)
     assert (round(s["criterion_max_rho"], 3), round(s["criterion_margin"], 3)) == (0.893, 0.107)
     en, nf = s["ensemble"], s["noise_free"]
-    assert (en["cycles_to_1pct"], en["cycles_to_0_5pct"], nf["cycles_to_1pct"], nf["cycles_to_0_5pct"]) == (60, 80, 60, 90)
+    assert (en["cycles_to_1pct"], en["cycles_to_0_5pct"]) == (60, 80)
+    assert (nf["cycles_to_1pct"], nf["cycles_to_0_5pct"]) == (60, 90)
     assert [round(v, 3) for v in (en["fuel_rms_mg_after_mean"], s["fuel_rms_mg_after"], en["fuel_rms_mg_after_max"])] \
         == [0.212, 0.186, 0.270]
     delayed = load_scenario("case1-sensor-delay")

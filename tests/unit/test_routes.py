@@ -111,5 +111,6 @@ def test_the_per_cycle_encoder_sends_what_the_reference_encoder_sends(which):
         theta = math.nan if i % 97 == 0 else rng.uniform(0.7, 1.35)
         args = (theta, rng.randrange(0, 40), rng.random() < 0.9, None if i % 11 == 0 else rng.randrange(0, 70000))
         (a,), (b,) = fast.encode(*args), ref.encode(*args)
-        assert (a.arbitration_id, a.is_extended_id, bytes(a.data)) == (b.arbitration_id, b.is_extended_id, bytes(b.data))
+        assert ((a.arbitration_id, a.is_extended_id, bytes(a.data))
+                == (b.arbitration_id, b.is_extended_id, bytes(b.data)))
     assert fast.refused == ref.refused > 0
