@@ -78,7 +78,10 @@ def rows(summary: dict) -> list[tuple[str, str]]:
         o = summary["sensor_offsets"]
         out.append(("O2 offsets learned in overrun", ", ".join(f"{k} {v:+.4f}" for k, v in o.items()) or "none"))
     if summary.get("diagnostic_cycle") is not None:
-        out.append(("DIAGNOSTIC (learning frozen)", f"cycle {summary['diagnostic_cycle']}: {summary['diagnostic_reason']}"))
+        text = f"cycle {summary['diagnostic_cycle']}: {summary['diagnostic_reason']}"
+        if summary.get("diagnostic_cleared_cycle") is not None:
+            text += f"; cleared at cycle {summary['diagnostic_cleared_cycle']} (O2 offsets re-learned in overrun)"
+        out.append(("DIAGNOSTIC (learning frozen)", text))
     if len(summary.get("theta_by_cell", {})) > 1:
         out.append(("theta per cell", ", ".join(f"{c}: {v:.4f}" for c, v in summary["theta_by_cell"].items())))
     return out

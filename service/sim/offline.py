@@ -84,7 +84,7 @@ def expand_schedule(scn: Scenario, cycles: int) -> Schedule:
 
 @dataclass
 class Trace:
-    """Per-cycle record of a run (CSV columns)."""
+    """Per-cycle arrays of a run (written as the cycle record by :mod:`railcal.diag.records`)."""
 
     cycle: np.ndarray
     rpm: np.ndarray
@@ -96,14 +96,6 @@ class Trace:
     error: np.ndarray
     learning: np.ndarray
     cell: np.ndarray
-
-    COLUMNS = ("cycle", "rpm", "desired_mg", "actual_mg", "theta", "fe_predicted", "fe_measured", "error", "learning",
-               "cell")
-
-    def write_csv(self, path) -> None:
-        data = np.column_stack([getattr(self, c) for c in self.COLUMNS])
-        fmt = ["%d", "%.3f", "%.6f", "%.6f", "%.7f", "%.7f", "%.7f", "%.4e", "%d", "%d"]
-        np.savetxt(path, data, delimiter=",", header=",".join(self.COLUMNS), comments="", fmt=fmt)
 
 
 def _lag_pole(lag_s: float, cycle_s: float) -> float:
@@ -181,6 +173,9 @@ class SimResult:
     overrun_adaptations: int
     diagnostic_cycle: int
     diagnostic_reason: str
+    """why the diagnostic latched (first latch); non-empty whenever ``diagnostic_cycle`` >= 0"""
+    diagnostic_cleared_cycle: int = -1
+    """cycle at which that latch was cleared (O2 sensors re-referenced in overrun), -1 if never"""
 
 
 def simulate(scn: Scenario, cycles: int | None = None, gains: tuple[float, float] | None = None,
@@ -269,13 +264,11 @@ def simulate_full(scn: Scenario, cycles: int | None = None, gains: tuple[float, 
     adapter = OverrunAdapter(max_offset=cal.overrun_max_offset) if cal.overrun_adaptation else None
     diag = (CorrectionDiagnostic(cal.diagnostic_limit, cal.diagnostic_debounce_cycles, (cal.theta_min, cal.theta_max))
             if cal.diagnostic else None)
-    diag_cycle = -1
+    diag_cycle, diag_reason, diag_cleared = -1, "", -1
     warmup = WarmUp(guard)
     record_initial = cal.initial_errors == "recorded"
 
-    out = {c: np.empty(n) for c in Trace.COLUMNS}
-    theta_arr, actual_arr, pred_arr, meas_arr, err_arr, learn_arr = (
-        out["theta"], out["actual_mg"], out["fe_predicted"], out["fe_measured"], out["error"], out["learning"])
+    theta_arr, actual_arr, pred_arr, meas_arr, err_arr, learn_arr = (np.empty(n) for _ in range(6))
     m_f_des = sch.m_f_des.tolist()
     pidx = sch.point_index.tolist()
     cells_l = cells_k.tolist()
@@ -305,6 +298,8 @@ def simulate_full(scn: Scenario, cycles: int | None = None, gains: tuple[float, 
             if adapter is not None:
                 if adapter.update(cut_l[k], meas_out, f_i_meas):
                     if diag is not None:
+                        if diag.active and diag_cycle >= 0 and diag_cleared < 0:
+                            diag_cleared = k
                         diag.clear()  # the sensors were re-referenced: judge the correction afresh
                 elif adapter.implausible:
                     frozen = True
@@ -326,7 +321,7 @@ def simulate_full(scn: Scenario, cycles: int | None = None, gains: tuple[float, 
             record = k > 1 and (learn or record_initial or warmup.has_learned)
             theta = eilc.step(e if record else None, learn=learn)
             if learn and diag is not None and diag.update(theta, eilc.mean_theta()) and diag_cycle < 0:
-                diag_cycle = k
+                diag_cycle, diag_reason = k, diagnostic_reason(diag)
         et = mf / (theta * model_k * math.sqrt(dps[k])) if mf > 0.0 else 0.0  # (3) eq 32 inverted
         delivered = flow[k] * et
         f_e_plant = plant.step(p_i[k], t_i[k], p_e[k], t_e[k], spd[k], eta[k], egr[k], delivered)  # (4), (5)
@@ -345,13 +340,19 @@ def simulate_full(scn: Scenario, cycles: int | None = None, gains: tuple[float, 
         meas_out = meas_sensor.update(f_e_plant)  # (6)
         if model_sensor is not None:
             pred_out = model_sensor.update(f_e_model)
-    out["cell"][:] = cells_k
     trace = Trace(np.arange(n), sch.speed_rpm, sch.m_f_des / MG, actual_arr, theta_arr, pred_arr, meas_arr,
-                  err_arr, learn_arr, out["cell"])
+                  err_arr, learn_arr, cells_k.astype(float))
     return SimResult(trace, {c: e.mean_theta() for c, e in eilcs.items()}, gains_by_cell, designs,
                      {"exhaust_o2": float(adapter.exhaust_offset), "intake_o2": float(adapter.intake_offset)}
                      if adapter else {},
-                     adapter.adaptations if adapter else 0, diag_cycle, diag.reason if diag else "")
+                     adapter.adaptations if adapter else 0, diag_cycle, diag_reason, diag_cleared)
+
+
+def diagnostic_reason(diag: CorrectionDiagnostic) -> str:
+    """Why a latched diagnostic froze learning, taken when it latches (a later clear empties
+    ``diag.reason``); never empty."""
+    return diag.reason or (f"implausible correction (|theta mean - 1| > {diag.limit:g} or theta at its bounds "
+                           f"{diag.bounds[0]:g}..{diag.bounds[1]:g}) for {diag.debounce_cycles} cycles")
 
 
 def expected_theta(scn: Scenario, point: int = 0, cycles: int = 1000) -> float:
@@ -493,4 +494,5 @@ def run_summary(scn: Scenario, run: "SimResult | Trace", gains: tuple[float, flo
             s["overrun_adaptations"] = run.overrun_adaptations
         s["diagnostic_cycle"] = run.diagnostic_cycle
         s["diagnostic_reason"] = run.diagnostic_reason
+        s["diagnostic_cleared_cycle"] = run.diagnostic_cleared_cycle
     return s

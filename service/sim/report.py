@@ -16,7 +16,7 @@ from typing import Any
 from railcal.numerics.tuning import step_cycles
 from railcal.scenario import Scenario
 
-NEVER_KEYS = ("diagnostic_cycle",)
+NEVER_KEYS = ("diagnostic_cycle", "diagnostic_cleared_cycle")
 """Summary keys besides ``cycles_to_*`` where -1 means "never"."""
 
 STEP_HORIZON: int = inspect.signature(step_cycles).parameters["horizon"].default
