@@ -11,6 +11,15 @@ sensor model, gamma = m_f,des/theta):
   time-domain run of the same linear loop.
 
 Everything is linear and per operating point: the design is re-run when the cell changes.
+
+One rule for gamma, wherever gains are designed (``railcal tune``, ``gains = "auto"`` in
+``railcal simulate`` and in the daemon's learner): gamma = m_f,des / theta with theta = 1
+(:data:`DESIGN_THETA`; SPEC 6.4 step 2, "the expected converged theta, or 1"). A cell's gains are
+designed when the cell is first met, before anything is learned there, and the daemon cannot know
+the converged theta* (it needs the real injector); so the design uses the nominal model's gain,
+and ``tune`` and ``simulate`` design exactly what the daemon does. The criterion a run reports is
+evaluated at theta* (SPEC appendix A, "Figures"); with theta* > 1 the true loop gain is smaller by
+1/theta*, which slows the loop but keeps it inside (54) (the design keeps a margin).
 """
 
 from __future__ import annotations
@@ -22,6 +31,16 @@ import numpy as np
 
 from railcal.numerics.criterion import SensorDynamics, evaluate, transfer_polynomials
 from railcal.numerics.o2model import Coefficients
+
+
+DESIGN_THETA = 1.0
+"""theta of the design's gamma = m_f,des / theta (see the module docstring)."""
+
+
+def design_gamma(m_f_des_kg: float) -> float:
+    """gamma (kg) of the gain design for desired fuel ``m_f_des_kg``: m_f,des / :data:`DESIGN_THETA`
+    (eq 44, gamma = nominal model fuel at the commanded ET)."""
+    return m_f_des_kg / DESIGN_THETA
 
 
 @dataclass(frozen=True, slots=True)
@@ -129,6 +148,18 @@ def design_gains(c: Coefficients, gamma_kg: float, n: int, lead: int, o2_sigma: 
             best = (key, l, k, max_rho, rms, cyc)
     (_, l, k, max_rho, rms, cyc) = best  # type: ignore[misc]
     return GainDesign(l, k, max_rho, 1.0 - max_rho, cyc, rms * 1e6, total, len(feasible))
+
+
+def design_for_fuel(c: Coefficients, m_f_des_kg: float, n: int, lead: int, o2_sigma: float, budget_kg: float,
+                    sensor: SensorDynamics | None = None) -> GainDesign:
+    """:func:`design_gains` with the one gamma rule (:func:`design_gamma`): what ``tune``,
+    ``gains = "auto"`` offline and the daemon's learner all call.
+
+    :param c: the calibrator model's C1..C7 at the operating point and desired fuel (SPEC 6.4 step 1).
+    :param m_f_des_kg: desired fuel per cylinder per cycle, kg.
+    :raises ValueError: no candidate satisfies the constraints.
+    """
+    return design_gains(c, design_gamma(m_f_des_kg), n, lead, o2_sigma, budget_kg, sensor)
 
 
 def _dc_rate(c, gamma_kg, l, k, lead, sensor) -> float:

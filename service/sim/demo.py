@@ -25,6 +25,7 @@ from railcal.errors import ConfigError
 from railcal.scenario import Scenario
 from railcal.sim.ecu import EcuSimulator
 from railcal.sim.metrics import fuel_summary
+from railcal.sim.report import theta_figures
 
 
 def bench_config_path() -> Path:
@@ -209,8 +210,7 @@ def run_demo(scn: Scenario, cycles: int, speed: float, state_dir: Path,
         "cycles": len(actual),
         "speed": speed,
         "activation_cycle": activation,
-        "theta_final": float(rec.theta[-1]) if rec.theta else float("nan"),
-        "theta_mean_last_iteration": float(np.mean(rec.theta[-cfg.learning.cycles_per_iteration:])),
+        **theta_figures(rec.theta, cfg.learning.cycles_per_iteration),
         "theta_by_cell": {str(c): e.mean_theta() for c, e in sorted(learner.cells.items())},
         "frames_rx": counters["frames_rx"],
         "frames_tx": counters["frames_tx"],

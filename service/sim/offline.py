@@ -29,14 +29,19 @@ from railcal.daemon.guard import WarmUp
 from railcal.numerics.adaptation import CorrectionDiagnostic, OverrunAdapter
 from railcal.numerics.criterion import CriterionResult, SensorDynamics, admissible_ranges, evaluate
 from railcal.numerics.eilc import Eilc
-from railcal.numerics.o2model import O2Model, coefficients, gas_masses, lambda_to_o2
+from railcal.errors import ModelInputError
+from railcal.numerics.constants import LAMBDA_S, R_AIR, Y_O2_AIR
+from railcal.numerics.o2model import (O2Model, coefficients, coefficients_array, fixed_point_array, gas_masses,
+                                      gas_masses_array, lambda_to_o2)
 from railcal.numerics.plant import EnginePlant, SensorModel
-from railcal.numerics.tuning import GainDesign, design_gains
+from railcal.numerics.tuning import GainDesign, design_for_fuel
 from railcal.scenario import Scenario
 from railcal.settings import CellsSection, GuardSection
 from railcal.sim.metrics import ensemble_figures, fuel_summary
+from railcal.sim.report import theta_figures
 
 MG = 1e-6  # kg per mg
+ENSEMBLE_CHUNK = 250  # seeds per array run of the ensemble (bounds the memory of 10,000 seeds)
 ENSEMBLE_RUNS = 100  # noise seeds of the ensemble figures (summarise's default with noise); 20 leave 0.05 mg RMS of noise in the mean
 
 
@@ -151,14 +156,14 @@ def assumed_sensor(scn: Scenario, point: int = 0) -> SensorDynamics | None:
     return SensorDynamics(delay, pole) if (delay or pole) else None
 
 
-def design_for_point(scn: Scenario, point: int = 0, theta: float = 1.0) -> GainDesign:
-    """Auto gains (issue 7) at a point from its C, gamma = m_f,des/theta and the noise budget."""
+def design_for_point(scn: Scenario, point: int = 0) -> GainDesign:
+    """Auto gains (issue 7) at a point from its C and the noise budget, with the one gamma rule
+    of :mod:`railcal.numerics.tuning` (gamma = m_f,des, theta = 1): what ``railcal tune`` prints."""
     cal = scn.learning
     sensor = assumed_sensor(scn, point)
     lead = cal.resolved_lead(sensor.delay_cycles if sensor else 0)
-    gamma = scn.points[point].desired_fuel_mg * MG / theta
-    return design_gains(point_coefficients(scn, point), gamma, cal.cycles_per_iteration, lead, cal.o2_noise_sigma,
-                        cal.fuel_noise_budget_mg * MG, sensor)
+    return design_for_fuel(point_coefficients(scn, point), scn.points[point].desired_fuel_mg * MG,
+                           cal.cycles_per_iteration, lead, cal.o2_noise_sigma, cal.fuel_noise_budget_mg * MG, sensor)
 
 
 @dataclass
@@ -348,6 +353,305 @@ def simulate_full(scn: Scenario, cycles: int | None = None, gains: tuple[float, 
                      adapter.adaptations if adapter else 0, diag_cycle, diag_reason, diag_cleared)
 
 
+
+@dataclass
+class SeedRuns:
+    """Per-cycle arrays of several runs that differ only in the noise seed (one row per seed)."""
+
+    seeds: list[int]
+    theta: np.ndarray
+    actual_mg: np.ndarray
+    fe_predicted: np.ndarray
+    fe_measured: np.ndarray
+    error: np.ndarray
+    learning: np.ndarray
+
+
+def _seed_draws(scn: Scenario, seed: int, n: int) -> dict[str, np.ndarray]:
+    """The noise of one seed, drawn in the order :func:`simulate_full` draws it from its one
+    generator: the measured signals (each ``n`` values), the intake O2 (``n``), then the lambda
+    sensor (``n + 1``: one reading at the start and one after each cycle)."""
+    rng = np.random.default_rng(seed)
+    out: dict[str, np.ndarray] = {}
+    for signal in ("intake_pressure", "intake_temp", "exhaust_pressure", "exhaust_temp", "speed"):
+        f = scn.fault(signal)
+        if f.noise_sigma:
+            out[signal] = rng.normal(0.0, f.noise_sigma, size=n)
+    f = scn.fault("intake_o2")
+    if f.noise_sigma:
+        out["intake_o2"] = rng.normal(0.0, f.noise_sigma, size=n)
+    if scn.lambda_sensor.noise_sigma:
+        out["lambda"] = rng.normal(0.0, scn.lambda_sensor.noise_sigma, size=n + 1)
+    return out
+
+
+def vectorisable(scn: Scenario) -> bool:
+    """Whether :func:`simulate_seeds` runs the scenario on arrays of seeds: everything but a noisy
+    speed signal (it makes the cells, the steady detector and the model's sensor lag depend on the
+    seed; such a scenario runs seed by seed)."""
+    return not scn.fault("speed").noise_sigma
+
+
+def simulate_seeds(scn: Scenario, seeds: list[int], cycles: int | None = None,
+                   gains: tuple[float, float] | None = None, designs: dict[int, GainDesign] | None = None) -> SeedRuns:
+    """:func:`simulate_full` for several noise seeds at once, the per-cycle law on arrays of seeds.
+
+    Run ``i`` equals ``simulate_full(scn with seed = seeds[i], cycles, gains, designs=designs)`` to
+    floating-point rounding (tests/unit/test_ensemble_vector.py): the same noise draws, the same
+    order of one cycle (module docstring, SPEC appendix A), the same guard, warm-up, overrun
+    adaptation, diagnostic and EILC (eq 39) per seed, held in arrays; what does not depend on the
+    seed (schedule, cells, steadiness, rail pressure, auto-gain designs) is computed once.
+
+    :raises ValueError: the scenario is not :func:`vectorisable`.
+    """
+    if not vectorisable(scn):
+        raise ValueError("a noisy speed signal makes the cells depend on the seed: run seed by seed")
+    n = cycles or scn.cycles
+    r = len(seeds)
+    sch = expand_schedule(scn, n)
+    geom = scn.engine.to_geometry()
+    cal, guard, cm = scn.learning, scn.calibrator_guard, scn.calibrator_model
+    real = scn.real_injector.to_injector()
+    model_k = scn.model_injector.to_injector().flow_constant
+    rail = scn.rail.to_rail(0.0)
+    sqrt_dp = rail.mean_sqrt_dp(sch.t0_s, sch.cycle_s, geom.n_cyl, scn.rail.cyl_pressure_pa, sch.rail_mean)
+    flow = (real.flow_constant * sqrt_dp).tolist()
+    dps = (sch.rail_mean + scn.rail.sensor_offset_pa - cal.cyl_pressure_pa).tolist()
+
+    draws = [_seed_draws(scn, s, n) for s in seeds]
+
+    def measured(signal: str, truth: np.ndarray) -> np.ndarray:
+        """(r, n) if the signal is noisy, else (n,) shared by every seed."""
+        f = scn.fault(signal)
+        if f.noise_sigma:
+            return truth[None, :] + f.bias + np.vstack([d[signal] for d in draws])
+        return truth + f.bias
+
+    m_sig = [measured(s, t) for s, t in (("intake_pressure", sch.p_i), ("intake_temp", sch.t_i),
+                                         ("exhaust_pressure", sch.p_e), ("exhaust_temp", sch.t_e))]
+    m_speed = sch.speed_rpm + scn.fault("speed").bias
+    noisy_model = any(a.ndim == 2 for a in m_sig)
+    fi_fault = scn.fault("intake_o2")
+    fi_off = (fi_fault.bias + np.vstack([d["intake_o2"] for d in draws]).T if fi_fault.noise_sigma
+              else np.full((n, 1), fi_fault.bias))  # (n, r or 1)
+    ls = scn.lambda_sensor
+    lam_noise = (np.vstack([d["lambda"] for d in draws]).T if ls.noise_sigma else np.zeros((n + 1, 1)))
+
+    cells_k = cells_of(scn.cells, m_speed, sch.m_f_des)
+    cut = sch.m_f_des * 1e6 < guard.fuel_min_mg
+    blocked = (~steady_samples(guard, m_speed, sch.m_f_des, cells_k) | cut).tolist()
+    cut_l = cut.tolist()
+    fe_min = lambda_to_o2(guard.lambda_min)
+
+    # the plant starts at the steady state of the first point's desired fuel (as EnginePlant.initialise)
+    plant = EnginePlant(geom, real, rail, scn.rail.cyl_pressure_pa, "eq5")
+    plant.initialise(*(float(a[0]) for a in (sch.p_i, sch.t_i, sch.p_e, sch.t_e, sch.speed_rpm, sch.eta_v,
+                                              sch.egr, sch.m_f_des)))
+    pf_c, pf_e, pf_i = (np.full(r, v) for v in (plant.o2.f_c, plant.o2.f_e, plant.f_i))
+    # lambda sensor on the plant: delay line, first-order lag, bias + noise (SensorModel)
+    m_delay, m_pole = ls.delay_cycles, _lag_pole(ls.lag_s, float(sch.cycle_s[0]))
+    m_buf = [np.full(r, plant.o2.f_e) for _ in range(m_delay)]
+    m_y = np.full(r, plant.o2.f_e)
+    meas_out = m_y + ls.bias + lam_noise[0]
+    a_delay, eta_m = cm.sensor_delay_cycles, cm.volumetric_efficiency
+    y_model = None  # the model's sensor output state, from cycle 1 on
+    a_buf: list[np.ndarray] = []
+    a_pole = 0.0
+    mf_c = mf_e = None
+    pred_out = np.full(r, math.nan)
+
+    # EILC per cell: (r, N) buffers, one slot position for all seeds (each seed steps every cycle)
+    big_n = cal.cycles_per_iteration
+    reuse = dict(designs or {})
+    cells_state: dict[int, dict] = {}
+
+    def cell_state(cell: int, point: int) -> dict:
+        st = cells_state.get(cell)
+        if st is None:
+            g = gains
+            if g is None and cal.gains == "auto":
+                d = reuse.get(cell) or design_for_point(scn, point)
+                reuse[cell] = d
+                g = (d.learning_gain, d.compensation_gain)
+            s = cal.eilc_settings(g, a_delay)
+            st = cells_state[cell] = {"s": s, "dth": np.zeros((r, big_n)), "err": np.zeros((r, big_n)), "pos": 0,
+                                      "last": np.zeros(r)}
+        return st
+
+    def clear_errors(st: dict) -> None:  # Eilc.clear_errors: the pattern oldest first, errors zero
+        p = st["pos"]
+        st["dth"] = np.concatenate([st["dth"][:, p:], st["dth"][:, :p]], axis=1)
+        st["err"] = np.zeros((r, big_n))
+        st["pos"] = 0
+        st["last"] = st["dth"][:, -1].copy()
+
+    # WarmUp, OverrunAdapter and CorrectionDiagnostic per seed (their parameters from the real classes)
+    wu_good, wu_learned = np.zeros(r, dtype=np.int64), np.zeros(r, dtype=bool)
+    wu_need = np.full(r, guard.activation_cycles, dtype=np.int64)
+    adapter = OverrunAdapter(max_offset=cal.overrun_max_offset) if cal.overrun_adaptation else None
+    if adapter is not None:
+        ad_run, ad_n = 0, 0
+        ad_sum_e, ad_sum_i = np.zeros(r), np.zeros(r)
+        ad_exh, ad_int, ad_impl = np.zeros(r), np.zeros(r), np.zeros(r, dtype=bool)
+    diag = (CorrectionDiagnostic(cal.diagnostic_limit, cal.diagnostic_debounce_cycles, (cal.theta_min, cal.theta_max))
+            if cal.diagnostic else None)
+    dg_active, dg_count = np.zeros(r, dtype=bool), np.zeros(r, dtype=np.int64)
+    record_initial = cal.initial_errors == "recorded"
+
+    out_theta, out_actual, out_pred, out_meas, out_err, out_learn = (np.empty((r, n)) for _ in range(6))
+    m_f_des = sch.m_f_des.tolist()
+    pidx = sch.point_index.tolist()
+    cells_l = cells_k.tolist()
+    true_sig = [a.tolist() for a in (sch.p_i, sch.t_i, sch.p_e, sch.t_e, sch.speed_rpm, sch.eta_v, sch.egr)]
+    mspd = m_speed.tolist()
+    plant_model = O2Model(geom, "eq5")  # gas masses of the true signals, cached on their inputs
+    cal_model = O2Model(geom, cal.closure)  # the calibrator's C when its measured signals are shared
+    n_ev = geom.exhaust_events_per_step
+    nan_r = np.full(r, math.nan)
+    cell = 0
+    first = min(1, n - 1)
+    st = cell_state(cells_l[first], pidx[first])
+    for k in range(n):
+        mf = m_f_des[k]
+        f_i_meas = pf_i + fi_off[k]
+        fe_meas = meas_out
+        learn = np.zeros(r, dtype=bool)
+        if k == 0:
+            theta, e = np.ones(r), nan_r
+        else:
+            frozen = np.full(r, blocked[k])
+            if adapter is not None:  # OverrunAdapter.update on arrays (the run length is the same for all seeds)
+                took = np.zeros(r, dtype=bool)
+                if cut_l[k]:
+                    ad_run += 1
+                    if ad_run > adapter.settle_cycles:
+                        ad_sum_e += meas_out
+                        ad_sum_i += f_i_meas
+                        ad_n += 1
+                else:
+                    if ad_n >= adapter.min_cycles:
+                        off_e = ad_sum_e / ad_n - adapter.reference
+                        off_i = ad_sum_i / ad_n - adapter.reference
+                        ok = (np.abs(off_e) <= adapter.max_offset) & (np.abs(off_i) <= adapter.max_offset)
+                        ad_exh = np.where(ok, off_e, ad_exh)
+                        ad_int = np.where(ok, off_i, ad_int)
+                        ad_impl = ~ok
+                        took = ok
+                    ad_run, ad_n = 0, 0
+                    ad_sum_e, ad_sum_i = np.zeros(r), np.zeros(r)
+                if diag is not None:
+                    dg_active &= ~took
+                    dg_count[took] = 0
+                frozen |= ~took & ad_impl
+                fe_meas = meas_out - ad_exh
+                f_i_meas = f_i_meas - ad_int
+            frozen |= dg_active | (fe_meas < fe_min)
+            if k == 1:
+                e = nan_r
+                frozen[:] = True
+            else:
+                e = fe_meas - pred_out  # (1)
+            c = cells_l[k]
+            if c != cell:
+                cell = c
+                st = cell_state(c, pidx[k])
+                clear_errors(st)
+                frozen[:] = True
+            # WarmUp.update(not frozen) per seed  (2)
+            ok = ~frozen
+            restart = frozen
+            wu_good = np.where(ok, wu_good + 1, 0)
+            wu_need = np.where(restart & wu_learned, guard.resume_cycles, wu_need)
+            learn = ok & (wu_good > wu_need)
+            wu_learned |= learn
+            record = (k > 1) & (learn | record_initial | wu_learned)
+            # Eilc.step on arrays (eq 39, causal form)
+            s = st["s"]
+            p = st["pos"]
+            ev = np.where(record & np.isfinite(e), e, 0.0)
+            ev = np.clip(ev, -1.0, 1.0)
+            dth, err = st["dth"], st["err"]
+            d_old = dth[:, p]
+            e_lead = err[:, (p + s.lead) % big_n] if s.lead < big_n else ev
+            d = d_old + s.learning_gain * e_lead + s.compensation_gain * (ev - err[:, p])
+            d = np.where(np.isnan(d), d_old, d)
+            if math.isfinite(s.max_step_per_iteration):
+                d = np.clip(d, d_old - s.max_step_per_iteration, d_old + s.max_step_per_iteration)
+            d = np.clip(d, s.theta_min - 1.0, s.theta_max - 1.0)
+            d = np.where(learn, d, d_old)
+            dth[:, p] = d
+            err[:, p] = ev
+            st["pos"] = p + 1 if p + 1 < big_n else 0
+            st["last"] = d
+            theta = 1.0 + d
+            if diag is not None:  # CorrectionDiagnostic.update where the seed learned
+                mean = 1.0 + dth.mean(axis=1)
+                bad = (np.abs(mean - 1.0) > diag.limit) | (theta <= diag.bounds[0] + 1e-9) | (
+                    theta >= diag.bounds[1] - 1e-9)
+                dg_count = np.where(learn, np.where(bad, dg_count + 1, 0), dg_count)
+                dg_active |= learn & bad & (dg_count >= diag.debounce_cycles)
+        # (3) ET from the model injector (eq 32 inverted), fuel from the real one
+        et = mf / (theta * model_k * math.sqrt(dps[k])) if mf > 0.0 else np.zeros(r)
+        delivered = flow[k] * et
+        # (4), (5): plant O2 update with the delivered fuel, then the EGR loop (EnginePlant.step)
+        p_i, t_i, p_e, t_e, spd, eta, egr = (a[k] for a in true_sig)
+        plant_model.coefficients_for(p_i, t_i, p_e, t_e, spd, eta, 0.0)
+        g = plant_model.masses
+        c1, c2, c3, c4, c5, c6, c7 = coefficients_array(g, delivered, "eq5", n_ev)
+        if np.any(g.m_c * pf_c < LAMBDA_S * delivered):
+            raise ModelInputError("m_f", float(np.max(delivered)),
+                                  "rich mixture: m_c F_c < lambda_s m_f (combustion model needs O2 excess)")
+        f_e_old = pf_e
+        pf_c, pf_e = c1 * pf_c + c2 * pf_e + c3 * pf_i + c4 * delivered, c5 * pf_c + c6 * pf_e + c7 * delivered
+        if egr:
+            f_in = (1.0 - egr) * Y_O2_AIR + egr * f_e_old
+            m_im = p_i * geom.intake_manifold_volume_m3 / (R_AIR * t_i)
+            pf_i = f_in + math.exp(-geom.n_cyl * g.m_ic / m_im) * (pf_i - f_in)
+        else:
+            pf_i = np.full(r, Y_O2_AIR)
+        if k >= 1:
+            sig = [a[:, k] if a.ndim == 2 else float(a[k]) for a in m_sig]
+            if noisy_model:
+                gm = gas_masses_array(geom, *sig, mspd[k], eta_m)
+                cc = coefficients_array(gm, mf, cal.closure, n_ev)
+                m_c_model = gm.m_c
+            else:
+                cc = cal_model.coefficients_for(*sig, mspd[k], eta_m, mf)
+                m_c_model = cal_model.masses.m_c
+            if not np.all((0.0 <= f_i_meas) & (f_i_meas <= 1.0)):
+                raise ModelInputError("F_i", float(np.min(f_i_meas)), "intake O2 mass fraction must be in [0, 1]")
+            if y_model is None:  # the daemon's model start: the steady state of the measured signals
+                mf_c, mf_e = fixed_point_array(cc, f_i_meas, mf)
+                a_pole = _lag_pole(cm.sensor_lag_s, 120.0 / mspd[k])
+                y_model = mf_e + 0.0 * f_i_meas
+                a_buf = [y_model.copy() for _ in range(a_delay)]
+            if np.any(m_c_model * mf_c < LAMBDA_S * mf):
+                raise ModelInputError("m_f", mf, "rich mixture: m_c F_c < lambda_s m_f (combustion model needs O2 excess)")
+            d1, d2, d3, d4, d5, d6, d7 = cc
+            mf_c, mf_e = d1 * mf_c + d2 * mf_e + d3 * f_i_meas + d4 * mf, d5 * mf_c + d6 * mf_e + d7 * mf
+        out_theta[:, k] = theta
+        out_actual[:, k] = delivered / MG
+        out_pred[:, k] = pred_out
+        out_meas[:, k] = fe_meas
+        out_err[:, k] = e
+        out_learn[:, k] = learn
+        # (6) sensor models on both F_e (SensorModel.update)
+        x = pf_e
+        if m_delay:
+            m_buf.append(x)
+            x = m_buf.pop(0)
+        m_y = m_pole * m_y + (1.0 - m_pole) * x if m_pole else x
+        meas_out = m_y + ls.bias + lam_noise[k + 1]
+        if y_model is not None:
+            x = mf_e
+            if a_delay:
+                a_buf.append(x)
+                x = a_buf.pop(0)
+            y_model = a_pole * y_model + (1.0 - a_pole) * x if a_pole else x
+            pred_out = y_model
+    return SeedRuns(list(seeds), out_theta, out_actual, out_pred, out_meas, out_err, out_learn)
+
+
 def diagnostic_reason(diag: CorrectionDiagnostic) -> str:
     """Why a latched diagnostic froze learning, taken when it latches (a later clear empties
     ``diag.reason``); never empty."""
@@ -424,12 +728,16 @@ def ensemble_summary(scn: Scenario, cycles: int | None = None, gains: tuple[floa
         raise ValueError("ensemble runs must be >= 1")
     if first is None:
         first = simulate_full(scn, cycles, gains)
-    traces = [first.trace]
-    for i in range(1, runs):
-        run = simulate_full(scn.model_copy(update={"seed": scn.seed + i}), cycles, gains, designs=first.designs)
-        traces.append(run.trace)
-    return ensemble_figures(traces[0].desired_mg, np.vstack([t.actual_mg for t in traces]),
-                            scn.activation_cycle)
+    actual = [first.trace.actual_mg[None, :]]
+    seeds = [scn.seed + i for i in range(1, runs)]
+    if vectorisable(scn):  # the same per-cycle law on arrays of seeds (equal to the loop below)
+        for lo in range(0, len(seeds), ENSEMBLE_CHUNK):
+            actual.append(simulate_seeds(scn, seeds[lo:lo + ENSEMBLE_CHUNK], cycles, gains, first.designs).actual_mg)
+    else:
+        for seed in seeds:
+            run = simulate_full(scn.model_copy(update={"seed": seed}), cycles, gains, designs=first.designs)
+            actual.append(run.trace.actual_mg[None, :])
+    return ensemble_figures(first.trace.desired_mg, np.vstack(actual), scn.activation_cycle)
 
 
 def summarise(scn: Scenario, cycles: int | None = None, gains: tuple[float, float] | None = None,
@@ -472,8 +780,7 @@ def run_summary(scn: Scenario, run: "SimResult | Trace", gains: tuple[float, flo
         "cycles": int(len(trace.cycle)),
         "gains": info["gains"],
         "lead": info["lead"],
-        "theta_final": float(trace.theta[-1]),
-        "theta_mean_last_iteration": float(np.mean(trace.theta[-scn.learning.cycles_per_iteration:])),
+        **theta_figures(trace.theta, scn.learning.cycles_per_iteration),
         "theta_expected": info["theta_expected"],
         "criterion_max_rho": crit.max_rho,
         "criterion_w_at_max": crit.w_at_max,

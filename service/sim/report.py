@@ -13,6 +13,8 @@ from __future__ import annotations
 import inspect
 from typing import Any
 
+import numpy as np
+
 from railcal.numerics.tuning import step_cycles
 from railcal.scenario import Scenario
 
@@ -46,6 +48,44 @@ def cycles_text(v: int | None) -> str:
     return "never" if v is None or v < 0 else str(v)
 
 
+def theta_figures(theta: Any, cycles_per_iteration: int) -> dict:
+    """The learned correction factor of a run, as the pattern it is (issue 16).
+
+    The EILC learns a pattern of N = ``cycles_per_iteration`` theta values (one per position in the
+    iteration); the last cycle's theta is one phase of it. The learned factor is the pattern's mean
+    over the last iteration (what :meth:`railcal.numerics.eilc.Eilc.mean_theta` stores per cell),
+    its spread the min, max and standard deviation over the same N cycles.
+
+    :returns: ``theta_learned``, ``theta_pattern_min``, ``theta_pattern_max``, ``theta_pattern_std``,
+        plus ``theta_final`` and ``theta_mean_last_iteration`` (= ``theta_learned``, kept for readers
+        of the earlier summaries); NaN for an empty run.
+    """
+    t = np.asarray(theta, dtype=float)
+    last = t[-cycles_per_iteration:]
+    if last.size == 0:
+        nan = float("nan")
+        return dict.fromkeys(("theta_final", "theta_learned", "theta_mean_last_iteration", "theta_pattern_min",
+                              "theta_pattern_max", "theta_pattern_std"), nan)
+    mean = float(np.mean(last))
+    return {"theta_final": float(t[-1]), "theta_learned": mean, "theta_mean_last_iteration": mean,
+            "theta_pattern_min": float(np.min(last)), "theta_pattern_max": float(np.max(last)),
+            "theta_pattern_std": float(np.std(last))}
+
+
+def theta_text(s: dict) -> str:
+    """"mean (min..max)" of :func:`theta_figures` keys (the mean alone if a summary has no spread)."""
+    mean = s.get("theta_learned", s.get("theta_mean_last_iteration"))
+    if mean is None:
+        return "n/a"
+    if s.get("theta_pattern_min") is None:
+        return f"{mean:.5f}"
+    return f"{mean:.5f} ({s['theta_pattern_min']:.4f}..{s['theta_pattern_max']:.4f})"
+
+
+THETA_ROW = "theta learned: pattern mean (min..max)"
+"""The pattern is the last iteration's N theta values (:func:`theta_figures`)."""
+
+
 def fuel_rows(s: dict) -> list[tuple[str, str]]:
     """Table rows of the fuel summary shared by simulate, demo and replay."""
     return [
@@ -54,7 +94,7 @@ def fuel_rows(s: dict) -> list[tuple[str, str]]:
         ("fuel after (last 300 cycles)", f"{s['fuel_mg_after']:.3f} mg"),
         ("steady-state error", f"{s['fuel_error_pct_after']:+.3f} %"),
         ("cycles to 1 % / 0.5 %", f"{cycles_text(s['cycles_to_1pct'])} / {cycles_text(s['cycles_to_0_5pct'])}"),
-        ("theta final", f"{s['theta_final']:.5f}"),
+        (THETA_ROW, theta_text(s)),
     ]
 
 
