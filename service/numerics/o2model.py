@@ -238,3 +238,75 @@ def o2_mole_to_mass(x_o2: float, molar_mass_exhaust: float = M_EXHAUST) -> float
     if not (0.0 <= x_o2 <= 1.0):
         raise ModelInputError("x_O2", x_o2, "O2 mole fraction must be in [0, 1]")
     return x_o2 * M_O2 / molar_mass_exhaust
+
+
+# --- the same equations on arrays (one value per noise seed; railcal.sim.offline's ensemble) -----
+
+
+def _positive_array(name: str, value) -> None:
+    import numpy as np
+
+    v = np.asarray(value, dtype=float)
+    if not np.all((0.0 < v) & (v < math.inf)):
+        raise ModelInputError(name, float(v.flat[np.argmin((0.0 < v) & (v < math.inf))]), "must be a finite number > 0")
+
+
+def gas_masses_array(geom: EngineGeometry, p_i, t_i, p_e, t_e, speed_rpm, eta_v: float) -> GasMasses:
+    """:func:`gas_masses` (eqs 21-27) element-wise on arrays of signals (numpy broadcasting).
+
+    :raises ModelInputError: as :func:`gas_masses`, if any element fails.
+    """
+    import numpy as np
+
+    for name, v in (("p_i", p_i), ("T_i", t_i), ("p_e", p_e), ("T_e", t_e), ("speed_rpm", speed_rpm)):
+        _positive_array(name, v)
+    if not (0.0 < eta_v <= 1.0):
+        raise ModelInputError("eta_v", eta_v, "volumetric efficiency must be in (0, 1]")
+    d_i = p_i / (R_AIR * t_i)  # (21)-(24) as in gas_masses
+    m_c = d_i * geom.v_ivc_m3
+    m_e = p_e * geom.exhaust_manifold_volume_m3 / (R_AIR * t_e)
+    m_ic = eta_v * m_c
+    dp = p_e - p_i
+    dm_rest_b = np.copysign(1.0, dp) * geom.piston_area_m2 * np.sqrt(2.0 * d_i * np.abs(dp)) * geom.k2_rad / (
+        2.0 * math.pi * speed_rpm / 60.0)  # (27)
+    m_ec = np.maximum(d_i * geom.k1_m3 + dm_rest_b, 0.0)  # (25), (26)
+    if np.any(m_c - m_ic - m_ec < 0.0):
+        raise ModelInputError("eta_v", eta_v, "residual gas would be negative: eta_v too large for 1 - m_ec/m_c")
+    return GasMasses(m_c, m_e, m_ic, m_ec)
+
+
+def coefficients_array(g: GasMasses, m_f, closure: Closure = "eq5", n_ev: int = 1) -> Coefficients:
+    """:func:`coefficients` (eqs 10-16, beta form of SPEC 2.5) element-wise on arrays.
+
+    :raises ModelInputError: as :func:`coefficients`, if any element fails.
+    """
+    import numpy as np
+
+    mf = np.asarray(m_f, dtype=float)
+    if not np.all((0.0 <= mf) & (mf < math.inf)):
+        raise ModelInputError("m_f", float(np.min(mf)), "fuel mass must be finite and >= 0")
+    m_c, m_e, m_ic, m_ec = g
+    m_ce = m_ic + m_ec + m_f if closure == "eq5" else m_ic + m_ec + 0.0 * mf  # (5) or (30)
+    beta = m_ce / m_e
+    if not np.all((0.0 <= beta) & (beta <= 1.0)):
+        raise ModelInputError("m_ce/m_e", float(np.max(beta)), "exhaust mass exchange ratio must lie in [0, 1]")
+    if n_ev != 1:
+        beta = 1.0 - (1.0 - beta) ** n_ev
+    m = m_c + m_f
+    return Coefficients(1.0 - (m_ce - beta * m_ec) / m, m_ec * (1.0 - beta) / m_c, m_ic / m_c + 0.0 * m,
+                        -LAMBDA_S * (m - m_ce + beta * m_ec) / (m_c * m), beta * m_c / m, 1.0 - beta,
+                        -beta * LAMBDA_S / m)
+
+
+def fixed_point_array(c: Coefficients, f_i, m_f):
+    """:func:`fixed_point` element-wise on arrays: (F_c*, F_e*)."""
+    import numpy as np
+
+    if not np.all((0.0 <= np.asarray(f_i)) & (np.asarray(f_i) <= 1.0)):
+        raise ModelInputError("F_i", float(np.min(f_i)), "intake O2 mass fraction must be in [0, 1]")
+    c1, c2, c3, c4, c5, c6, c7 = c
+    b1 = c3 * f_i + c4 * m_f
+    b2 = c7 * m_f
+    a11, a12, a21, a22 = 1.0 - c1, -c2, -c5, 1.0 - c6
+    det = a11 * a22 - a12 * a21
+    return (b1 * a22 - a12 * b2) / det, (a11 * b2 - a21 * b1) / det
