@@ -14,7 +14,6 @@ from railcal import logs
 from railcal.cli.common import (EXIT_FAIL, MAX_CYCLES, JsonFile, JsonFlag, boundary, check_plot_path, console,
                                 err_console, fail, json_text, load_scenario_arg, print_json, summary_table, parse_cycle_window, LateShare, Fallback)
 from railcal.fileio import StagedOutputs
-from railcal.sim.demo import run_demo
 from railcal.sim.report import fuel_rows, never_as_none
 
 
@@ -53,6 +52,8 @@ def command(
     if route not in AVAILABLE_ROUTES:
         fail(f"--route: route '{route.value}' is not available in this version")
     window = parse_cycle_window("--fallback", fallback)
+    from railcal.sim.demo import run_demo  # python-can and the daemon: only this command needs them
+
     logs.setup("warning")
     scn = load_scenario_arg(scenario)
     cycles = cycles or scn.cycles

@@ -9,7 +9,6 @@ import typer
 
 from railcal.cli.common import (MAX_CYCLES, JsonFile, JsonFlag, boundary, check_plot_path, console, json_text,
                                 load_scenario_arg, parse_gains, print_json, summary_table)
-from railcal.diag.records import trace_rows, write_record
 from railcal.fileio import StagedOutputs
 from railcal.sim.offline import summarise
 from railcal.sim.report import apply_overrides, cycles_text, fuel_rows, never_as_none
@@ -43,7 +42,10 @@ def command(
         result, summary = summarise(scn, cycles, g, ensemble)
         summary = never_as_none(summary)
         trace = result.trace
-        out.write(csv_out, lambda p: write_record(p, "simulate", trace_rows(trace)))
+        if csv_out:
+            from railcal.diag.records import trace_rows, write_record  # python-can (and asammdf): only for --csv
+
+            out.write(csv_out, lambda p: write_record(p, "simulate", trace_rows(trace)))
         if plot:
             from railcal.sim.plot import plot_trace
 

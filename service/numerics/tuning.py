@@ -118,21 +118,54 @@ def design_gains(c: Coefficients, gamma_kg: float, n: int, lead: int, o2_sigma: 
     """Fastest (L, K) with criterion margin >= ``min_margin``, a stable inner loop and fuel RMS
     <= ``budget_kg`` at O2 noise ``o2_sigma``.
 
+    Every candidate is judged as :func:`railcal.numerics.criterion.evaluate` (801 frequencies) and
+    :func:`noise_rms` (4096) would judge it, one row of L values per K at a time (G and the
+    frequency grids do not depend on the gains): the same figures, the noise RMS to rounding.
+
     :raises ValueError: no candidate satisfies the constraints (the budget is too tight).
     """
     l_grid = np.linspace(-40.0, -0.5, 80) if l_grid is None else l_grid
     k_grid = np.linspace(-20.0, 6.0, 27) if k_grid is None else k_grid
+    ls = np.asarray(l_grid, dtype=float)
+    num, den = transfer_polynomials(c, sensor)
+    # criterion (54') grid, as evaluate(points=801)
+    w = np.linspace(0.0, math.pi, 801)
+    z = np.exp(1j * w)
+    gg = gamma_kg * (np.polyval(num, z) / np.polyval(den, z))
+    lead_phase = np.exp(1j * lead * w)
+    # noise grid, as noise_rms(points=4096)
+    pts = 4096
+    zn_ = np.exp(1j * ((np.arange(pts) + 0.5) * math.pi / pts))
+    g_n = np.polyval(num, zn_) / np.polyval(den, zn_)
+    q = 1.0 - zn_ ** (-n)
+    z_lead = zn_ ** (lead - n)
+    a = gamma_kg * g_n
+    q_r, q_i, zl_r, zl_i, a_r, a_i = q.real, q.imag, z_lead.real, z_lead.imag, a.real, a.imag
     feasible = []
     total = 0
     for k in k_grid:
-        for l in l_grid:
-            total += 1
-            res = evaluate(c, gamma_kg, float(l), float(k), lead, sensor, points=801)
-            if not res.inner_loop_stable or res.margin < min_margin:
-                continue
-            rms = noise_rms(c, gamma_kg, float(l), float(k), n, lead, o2_sigma, sensor, points=4096)
-            if rms <= budget_kg:
-                feasible.append((res.max_rho, float(l), float(k), rms))
+        k = float(k)
+        total += len(ls)
+        char = np.polyadd(den, gamma_kg * k * num)
+        radius = float(np.max(np.abs(np.roots(char)))) if len(char) > 1 else 0.0
+        if not radius < 1.0:
+            continue
+        rho = np.abs(1.0 - ls[:, None] * lead_phase * gg / (1.0 + k * gg))
+        max_rho = rho[np.arange(len(ls)), np.argmax(rho, axis=1)]
+        ok = ~(1.0 - max_rho < min_margin)
+        if not ok.any():
+            continue
+        # T = gamma C / (1 + gamma G C) with C = u/q, u = L z^(lead-N) + K q, q = 1 - z^-N:
+        # |T|^2 = gamma^2 |u|^2 / |q + gamma G u|^2, in real arithmetic
+        lk = ls[ok, None]
+        u_r, u_i = lk * zl_r + k * q_r, lk * zl_i + k * q_i
+        v_r = q_r + (a_r * u_r - a_i * u_i)
+        v_i = q_i + (a_r * u_i + a_i * u_r)
+        t2 = (gamma_kg * gamma_kg) * (u_r * u_r + u_i * u_i) / (v_r * v_r + v_i * v_i)
+        rms = o2_sigma * np.sqrt(np.mean(t2, axis=1))
+        for l, mr, r in zip(ls[ok].tolist(), max_rho[ok].tolist(), rms.tolist()):
+            if r <= budget_kg:
+                feasible.append((mr, l, k, r))
     if not feasible:
         raise ValueError("no admissible gains meet the fuel-noise budget; raise the budget or lower the noise")
     # rank by a cheap proxy first, then the time-domain settle on the best few

@@ -117,3 +117,34 @@ def test_no_diagnostic_no_reason():
     scn = apply_overrides(load_scenario("paper-case1"), None, None, None, diagnostic=True)
     run = simulate_full(scn, 600)
     assert run.diagnostic_cycle == -1 and run.diagnostic_reason == "" and run.diagnostic_cleared_cycle == -1
+
+
+def _reference_design(c, gamma, n, lead, sigma, budget, sensor, l_grid, k_grid, min_margin=0.02):
+    """The per-candidate loop design_gains replaced: evaluate (801 points) and noise_rms (4096) each."""
+    from railcal.numerics.tuning import _dc_rate, noise_rms, step_cycles
+
+    feasible = []
+    for k in k_grid:
+        for l in l_grid:
+            res = evaluate(c, gamma, float(l), float(k), lead, sensor, points=801)
+            if not res.inner_loop_stable or res.margin < min_margin:
+                continue
+            rms = noise_rms(c, gamma, float(l), float(k), n, lead, sigma, sensor, points=4096)
+            if rms <= budget:
+                feasible.append((res.max_rho, float(l), float(k), rms))
+    scored = sorted((_dc_rate(c, gamma, l, k, lead, sensor), mr, l, k, rms) for mr, l, k, rms in feasible)
+    best = min(((step_cycles(c, gamma, l, k, n, lead, sensor), rms), l, k, mr) for _, mr, l, k, rms in scored[:40])
+    return best[1], best[2], best[3], len(feasible)
+
+
+@pytest.mark.parametrize("name", ["paper-case1", "case1-sensor-delay"])
+def test_design_on_rows_of_candidates_equals_the_candidate_loop(name):
+    scn = load_scenario(name)
+    sensor = assumed_sensor(scn, 0)
+    lead = scn.learning.resolved_lead(sensor.delay_cycles if sensor else 0)
+    c = point_coefficients(scn, 0)
+    l_grid, k_grid = np.linspace(-30.0, -0.5, 24), np.linspace(-16.0, 6.0, 12)
+    got = design_gains(c, 20.0 * MG, 10, lead, 0.001, 0.25 * MG, sensor, l_grid=l_grid, k_grid=k_grid)
+    l, k, max_rho, admissible = _reference_design(c, 20.0 * MG, 10, lead, 0.001, 0.25 * MG, sensor, l_grid, k_grid)
+    assert (got.learning_gain, got.compensation_gain, got.admissible) == (l, k, admissible)
+    assert got.max_rho == pytest.approx(max_rho, abs=1e-14)
