@@ -14,6 +14,10 @@ k >= 1 (SPEC appendix A):
 
 Cycle 0 is not a calibrator sample (on the bus its counter value only starts the count): theta = 1.
 Cycle 1 starts the model at the steady state of its measured signals, so its error does not exist.
+
+:func:`simulate_full` is the reference, one seed with Python floats. The noise ensemble runs the
+same law on arrays of seeds (:func:`simulate_seeds`, one numpy operation per step for all seeds),
+equal to the reference run seed by seed.
 """
 
 from __future__ import annotations
