@@ -11,6 +11,7 @@ loaded machine the CPU time is the figure that stands for an idle one):
 * ``ensemble_command_s``: ``railcal simulate -s paper-case1 --gains auto --o2-noise 0.001``
   (100 noise seeds) as a new process, start-up included (target < 2 s);
 * ``startup_s``: that process with ``--help`` only (imports and the command line);
+* ``1500_cycles_and_summary_s``: one 1500-cycle run and its summary (no ensemble);
 * ``auto_design_s``: one auto-gain design (``design_for_point``, paper-case1).
 
 With ``RAILCAL_BENCH_PYTHONPATH`` set (a baseline copy of the package, e.g. the previous commit),
@@ -46,7 +47,7 @@ def _child_run(args: list[str], env: dict) -> tuple[float, float]:
 def one_round(cycles: int) -> dict:
     """One round of every figure in this process (``--inner``), for the package on sys.path."""
     from railcal.scenario import load_scenario
-    from railcal.sim.offline import design_for_point, simulate
+    from railcal.sim.offline import design_for_point, run_summary, simulate, simulate_full
 
     out: dict = {}
     for name in ("paper-case1", "paper-case2"):
@@ -56,6 +57,10 @@ def one_round(cycles: int) -> dict:
         simulate(scn, cycles)
         out[f"{name}_cycles_per_s_wall"] = cycles / (time.perf_counter() - t0)
         out[f"{name}_cycles_per_s_cpu"] = cycles / (time.process_time() - c0)
+        c0, t0 = time.process_time(), time.perf_counter()
+        run_summary(scn, simulate_full(scn, 1500))
+        out[f"{name}_1500_cycles_and_summary_s_wall"] = time.perf_counter() - t0
+        out[f"{name}_1500_cycles_and_summary_s_cpu"] = time.process_time() - c0
     scn = load_scenario("paper-case1").updated(learning={"gains": "auto", "o2_noise_sigma": 0.001})
     c0, t0 = time.process_time(), time.perf_counter()
     design_for_point(scn, 0)
