@@ -45,7 +45,8 @@ from railcal.sim.metrics import ensemble_figures, fuel_summary
 from railcal.sim.report import theta_figures
 
 MG = 1e-6  # kg per mg
-ENSEMBLE_CHUNK = 250  # seeds per array run of the ensemble (bounds the memory of 10,000 seeds)
+ENSEMBLE_CHUNK = 250  # most seeds per array run of the ensemble
+ENSEMBLE_MEMORY = 256 * 2**20  # bytes of per-cycle arrays per array run; fewer than 8 seeds fit: seed by seed
 ENSEMBLE_RUNS = 100  # noise seeds of the ensemble figures (summarise's default with noise); 20 leave 0.05 mg RMS of noise in the mean
 
 
@@ -734,9 +735,11 @@ def ensemble_summary(scn: Scenario, cycles: int | None = None, gains: tuple[floa
         first = simulate_full(scn, cycles, gains)
     actual = [first.trace.actual_mg[None, :]]
     seeds = [scn.seed + i for i in range(1, runs)]
-    if vectorisable(scn):  # the same per-cycle law on arrays of seeds (equal to the loop below)
-        for lo in range(0, len(seeds), ENSEMBLE_CHUNK):
-            actual.append(simulate_seeds(scn, seeds[lo:lo + ENSEMBLE_CHUNK], cycles, gains, first.designs).actual_mg)
+    n = len(first.trace.actual_mg)
+    chunk = min(ENSEMBLE_CHUNK, ENSEMBLE_MEMORY // (n * 6 * 8))  # simulate_seeds keeps six (seeds, n) arrays
+    if vectorisable(scn) and chunk >= 8:  # the same per-cycle law on arrays of seeds (equal to the loop below)
+        for lo in range(0, len(seeds), chunk):
+            actual.append(simulate_seeds(scn, seeds[lo:lo + chunk], cycles, gains, first.designs).actual_mg)
     else:
         for seed in seeds:
             run = simulate_full(scn.model_copy(update={"seed": seed}), cycles, gains, designs=first.designs)
