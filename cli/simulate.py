@@ -9,7 +9,6 @@ import typer
 
 from railcal.cli.common import (MAX_CYCLES, JsonFile, JsonFlag, boundary, check_plot_path, console, json_text,
                                 load_scenario_arg, parse_gains, print_json, summary_table)
-from railcal.diag.records import trace_rows, write_record
 from railcal.fileio import StagedOutputs
 from railcal.sim.offline import summarise
 from railcal.sim.report import apply_overrides, cycles_text, fuel_rows, never_as_none
@@ -43,7 +42,10 @@ def command(
         result, summary = summarise(scn, cycles, g, ensemble)
         summary = never_as_none(summary)
         trace = result.trace
-        out.write(csv_out, lambda p: write_record(p, "simulate", trace_rows(trace)))
+        if csv_out:
+            from railcal.diag.records import trace_rows, write_record  # python-can (and asammdf): only for --csv
+
+            out.write(csv_out, lambda p: write_record(p, "simulate", trace_rows(trace)))
         if plot:
             from railcal.sim.plot import plot_trace
 
@@ -78,7 +80,10 @@ def rows(summary: dict) -> list[tuple[str, str]]:
         o = summary["sensor_offsets"]
         out.append(("O2 offsets learned in overrun", ", ".join(f"{k} {v:+.4f}" for k, v in o.items()) or "none"))
     if summary.get("diagnostic_cycle") is not None:
-        out.append(("DIAGNOSTIC (learning frozen)", f"cycle {summary['diagnostic_cycle']}: {summary['diagnostic_reason']}"))
+        text = f"cycle {summary['diagnostic_cycle']}: {summary['diagnostic_reason']}"
+        if summary.get("diagnostic_cleared_cycle") is not None:
+            text += f"; cleared at cycle {summary['diagnostic_cleared_cycle']} (O2 offsets re-learned in overrun)"
+        out.append(("DIAGNOSTIC (learning frozen)", text))
     if len(summary.get("theta_by_cell", {})) > 1:
         out.append(("theta per cell", ", ".join(f"{c}: {v:.4f}" for c, v in summary["theta_by_cell"].items())))
     return out
