@@ -22,7 +22,7 @@ from pathlib import Path
 import can
 import numpy as np
 import pytest
-from conftest import ECU_SPEED, daemon_config, subprocess_env
+from conftest import ECU_SPEED, daemon_config, subprocess_env, wait_until
 from typer.testing import CliRunner
 
 from railcal.cli.app import app
@@ -268,17 +268,19 @@ def test_record_writes_its_cycle_record_as_mf4_too(files, tmp_path):
     """The recorded frames played back onto a bus while `railcal record --csv X.mf4` listens: the same cycles."""
     frames = list(can.LogReader(str(files["record.mf4"])))
     channel = f"railcal-play-{uuid.uuid4().hex[:8]}"
-    listening = threading.Event()
 
     def play() -> None:
-        with can.Bus(interface="virtual", channel=channel) as bus:
-            listening.wait(30.0)
+        # the frames keep their recorded timestamps (staleness is judged on the frame clock, so the
+        # cycles are those of the recording however the player thread is scheduled), and the first
+        # is sent once the record command's bus has joined the channel (an event, not a delay)
+        with can.Bus(interface="virtual", channel=channel, preserve_timestamps=True) as bus:
+            assert wait_until(lambda: len(can.interfaces.virtual.channels.get(channel, ())) >= 2, 60.0)
             for m in frames:
-                bus.send(can.Message(arbitration_id=m.arbitration_id, is_extended_id=m.is_extended_id, data=m.data))
+                bus.send(can.Message(timestamp=m.timestamp, arbitration_id=m.arbitration_id,
+                                     is_extended_id=m.is_extended_id, data=m.data))
 
     player = threading.Thread(target=play, daemon=True)
     player.start()
-    threading.Timer(0.5, listening.set).start()  # the record command opens its bus within that
     out = tmp_path / "again.mf4"
     invoke("record", "--config", files["config"], "--interface", "virtual", "--channel", channel, "--csv", out,
            "--log", tmp_path / "again.blf", "--cycles", "700", "--duration", "300", "--quiet")
