@@ -38,6 +38,13 @@ Backoff = Annotated[tuple[float, float], AfterValidator(_backoff)]
 Fraction = Annotated[float, Field(ge=0, le=1, allow_inf_nan=False)]
 
 
+def _diagnostic_band(v: float | tuple[float, float]) -> float | tuple[float, float]:
+    lo, hi = (1.0 - v, 1.0 + v) if isinstance(v, (int, float)) else v
+    if not (math.isfinite(lo) and math.isfinite(hi) and 0 < lo < 1 < hi):
+        raise ValueError("must be [low, high] with 0 < low < 1 < high, or a number x in (0, 1) for [1 - x, 1 + x]")
+    return v
+
+
 class Strict(BaseModel):
     """Base: unknown keys are errors, values are validated on assignment, NaN is refused."""
 
@@ -111,7 +118,9 @@ class LearningSection(Strict):
     overrun_adaptation: bool = Field(False, description="learn O2 sensor offsets during fuel cut-off")
     overrun_max_offset: float = Field(0.03, gt=0, le=0.1, description="plausible O2 offset, mass fraction")
     diagnostic: bool = Field(True, description="freeze learning on an implausible correction")
-    diagnostic_limit: float = Field(0.15, gt=0, lt=1, description="implausible |theta - 1| (learned mean)")
+    diagnostic_limit: Annotated[float | tuple[float, float], AfterValidator(_diagnostic_band)] = Field(
+        (0.82, 1.23), description="plausible learned mean theta [low, high] (honest injectors settle in "
+        "[0.85, 1.20]; paper case 2's sensor bias heads to 0.73), or x for [1 - x, 1 + x]")
     diagnostic_debounce_cycles: int = Field(20, ge=1)
 
     @field_validator("gains")

@@ -254,7 +254,8 @@ class Learner:
         if skip:
             recorded = None
         theta = eilc.step(recorded, learn=learn)
-        if learn and self.diag is not None and self.diag.update(theta, eilc.mean_theta()):
+        if learn and self.diag is not None and not self.diag.active and self.diag.update(theta, eilc.mean_theta(),
+                                                                                         self.cell):
             log.error("diagnostic: implausible correction, learning frozen",
                       extra={"reason": self.diag.reason, "cell": self.cell})
 

@@ -10,6 +10,7 @@ reads as fuel error (SPEC 7: a bias of -0.02 becomes +36 % of fuel).
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass, field
 
 from railcal.numerics.constants import Y_O2_AIR
@@ -70,35 +71,93 @@ class OverrunAdapter:
         return fi - self.intake_offset
 
 
+DEFAULT_BAND = (0.82, 1.23)
+"""Plausible learned theta (``learning.diagnostic_limit``'s default). An honest engine's injectors
+settle anywhere in [0.85, 1.20]; the band leaves 0.03 beyond either end for the noise of the
+learned mean (its 10-cycle mean wanders +/-0.015 with auto gains at the designed O2 noise) and the
+transients of convergence, and catches paper case 2's intake-O2 bias (theta heading to 0.73)
+when the learned mean passes 0.82 (latched at cycle 225 with L = K = -1.2, 146 with auto gains; theta never below 0.80)."""
+TREND_CYCLES = 10
+TREND = 0.01
+"""A learned mean outside the band that still moves outward by more than this over the last
+:data:`TREND_CYCLES` learning cycles latches at once, without the debounce: fast gains move the
+learned mean by up to 0.005 a cycle (paper case 2 with gains = "auto"), so a 20-cycle debounce
+would let a biased sensor drive theta 0.1 past the band before learning stops. An honest engine's
+learned mean does not leave the band at all, moving or not."""
+BOUND_MARGIN = 0.005
+"""A learned mean this close to a clamp counts as "theta at its bound": the clamp, not the engine,
+holds the pattern there (with a per-cycle pattern only part of the cycles touch the clamp)."""
+
+
+def diagnostic_band(limit: "float | tuple[float, float]") -> tuple[float, float]:
+    """The plausible band of the learned theta: ``limit`` as [low, high], or ``x`` as [1 - x, 1 + x]."""
+    if isinstance(limit, (int, float)):
+        return 1.0 - float(limit), 1.0 + float(limit)
+    lo, hi = limit
+    return float(lo), float(hi)
+
+
 @dataclass
 class CorrectionDiagnostic:
-    """Debounced diagnostic: theta at its bounds, or a learned injector error beyond ``limit``.
+    """Debounced diagnostic: a learned theta outside its plausible band, or theta held at a clamp.
 
-    Production-style debouncing: the condition must hold for ``debounce_cycles`` consecutive
-    cycles to latch; once latched, learning freezes until :meth:`clear`.
+    Judged on each learning cycle from the cell's learned mean theta (the mean of its N-cycle
+    pattern, eq 39's dtheta plus 1), which the per-cycle rail-pressure wave correction does not
+    move. Production-style debouncing: a condition must hold for ``debounce_cycles`` consecutive
+    learning cycles to latch; a learned mean outside the band that is still moving outward (the
+    trend rule, :data:`TREND`) latches at once; once latched, learning freezes until :meth:`clear`
+    (a learning reset, or the overrun adaptation re-referencing the O2 sensors).
+
+    :param limit: plausible band [low, high] of the learned theta, or ``x`` for [1 - x, 1 + x].
+        The band is asymmetric by default (:data:`DEFAULT_BAND`).
+    :param debounce_cycles: consecutive learning cycles a condition must hold to latch.
+    :param bounds: the clamp (theta_min, theta_max) of the learning law.
     """
 
-    limit: float = 0.15
+    limit: float | tuple[float, float] = DEFAULT_BAND
     debounce_cycles: int = 20
     bounds: tuple[float, float] = (0.8, 1.25)
     active: bool = False
     reason: str = ""
+    latches: int = 0
+    """how often it latched since the process started"""
     _count: int = field(default=0, repr=False)
+    _means: deque = field(default_factory=lambda: deque(maxlen=TREND_CYCLES), repr=False)
+    _cell: int | None = field(default=None, repr=False)
 
-    def update(self, theta: float, theta_mean: float) -> bool:
+    @property
+    def band(self) -> tuple[float, float]:
+        return diagnostic_band(self.limit)
+
+    def update(self, theta: float, theta_mean: float, cell: int | None = None) -> bool:
+        """One learning cycle: the theta applied and the cell's learned mean; returns :attr:`active`.
+
+        :param cell: the cell whose mean this is (a change restarts the trend, not the debounce).
+        """
         lo, hi = self.bounds
+        b_lo, b_hi = self.band
+        if cell != self._cell:
+            self._means.clear()
+            self._cell = cell
+        trend = theta_mean - self._means[0] if len(self._means) == self._means.maxlen else 0.0
+        self._means.append(theta_mean)
+        far = (theta_mean < b_lo and trend < -TREND) or (theta_mean > b_hi and trend > TREND)
         bad = ""
-        if abs(theta_mean - 1.0) > self.limit:
-            bad = f"learned injector correction {100 * (theta_mean - 1):+.1f} % exceeds +/-{100 * self.limit:.0f} %"
-        elif theta <= lo + 1e-9 or theta >= hi - 1e-9:
-            bad = f"theta {theta:.4f} at its bound"
+        if theta_mean < b_lo or theta_mean > b_hi:
+            bad = (f"learned theta {theta_mean:.4f} ({100 * (theta_mean - 1):+.1f} %) exceeds the plausible band "
+                   f"[{b_lo:.3g}, {b_hi:.3g}]")
+        elif (theta <= lo + 1e-9 or theta >= hi - 1e-9 or theta_mean <= lo + BOUND_MARGIN
+              or theta_mean >= hi - BOUND_MARGIN):
+            bad = f"theta {theta:.4f} (learned {theta_mean:.4f}) at its bound [{lo:g}, {hi:g}]"
         if bad:
             self._count += 1
-            if self._count >= self.debounce_cycles and not self.active:
+            if (self._count >= self.debounce_cycles or far) and not self.active:
                 self.active, self.reason = True, bad
+                self.latches += 1
         else:
             self._count = 0
         return self.active
 
     def clear(self) -> None:
         self.active, self.reason, self._count = False, "", 0
+        self._means.clear()
