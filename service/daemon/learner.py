@@ -94,6 +94,9 @@ class Learner:
         self.pred: SensorModel | None = None
         self.model_rejections = 0
         self.last_model_error: str | None = None
+        self.model_rejected = False
+        """the O2 model refused the inputs of the latest cycle (``Freeze.MODEL_REJECTS`` on the next)"""
+        self._rejected_quantity: str | None = None
         self.external_freeze = 0
         self.cycles = 0
         self.last: CycleResult | None = None
@@ -227,6 +230,8 @@ class Learner:
         pred = self.pred.clean_output if (self.pred is not None and self.model_valid) else None
         if pred is not None and fe_meas is not None and not (freeze & Freeze.STALE):
             error = fe_meas - pred
+        if self.model_rejected:
+            freeze |= Freeze.MODEL_REJECTS  # every signal may be fresh: the model refused their values
         if error is None:
             freeze |= Freeze.STALE if not freeze else 0
 
@@ -289,7 +294,26 @@ class Learner:
             f_e = self.model.step(*args, f_i, m_f)
             self.pred.update(f_e)  # type: ignore[union-attr]
             self.model_valid = True
+            self.model_rejected = False
         except ModelInputError as exc:
             self.model_valid = False
+            self.model_rejected = True
             self.model_rejections += 1
             self.last_model_error = str(exc)
+            if exc.quantity != self._rejected_quantity or self.model_rejections % 1000 == 1:
+                # a mapping mistake (gauge boost pressure without relative = true, a wrong unit) shows here
+                log.warning("O2 model rejects the cycle's inputs; learning frozen (model_rejects)",
+                            extra={"quantity": exc.quantity, "value": _loggable(exc.value), "reason": exc.reason,
+                                   "rejections": self.model_rejections, "inputs": {
+                                       k: _loggable(v[k]) for k in MODEL_INPUTS if k in v}})
+            self._rejected_quantity = exc.quantity
+
+
+def _loggable(v: object) -> object:
+    """A rejected value for the log: floats to 6 significant digits, anything else as is."""
+    if isinstance(v, float):
+        return float(f"{v:.6g}")
+    try:
+        return float(f"{float(v):.6g}")  # numpy scalars
+    except (TypeError, ValueError):
+        return str(v)
