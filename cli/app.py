@@ -12,7 +12,7 @@ from typing import Annotated
 import typer
 
 from railcal.cli import (check_config, criterion, demo, dump_dbc, ecu_sim, identify_sensor, install_service, monitor,
-                         plot, record, replay, run, simulate, status, tune)
+                         plot, record, replay, reset_learning, run, simulate, status, tune)
 from railcal.cli.common import EXIT_INTERNAL, boundary, describe_error, set_debug
 
 app = typer.Typer(
@@ -39,6 +39,7 @@ COMMANDS = {
     "monitor": monitor.command,
     "status": status.command,
     "plot": plot.command,
+    "reset-learning": reset_learning.command,
 }
 
 for _name, _func in COMMANDS.items():

@@ -35,6 +35,7 @@ INPUTS: dict[str, tuple[str, bool, tuple[float, float], float | None]] = {
     "cycle_counter": ("count", False, (0.0, math.inf), None),
     "lambda_state": ("count", False, (0.0, math.inf), None),
     "learn_enable": ("count", False, (0.0, math.inf), None),
+    "reset_learning": ("count", False, (0.0, math.inf), None),
     "theta_applied": ("ratio", False, (0.0, 10.0), None),
     "theta_applied_ref": ("count", False, (0.0, math.inf), None),
     "theta_source": ("count", False, (0.0, math.inf), None),
@@ -43,6 +44,7 @@ INPUTS: dict[str, tuple[str, bool, tuple[float, float], float | None]] = {
 ``theta_applied`` (a factor), ``theta_applied_ref`` (the cycle reference of the answer used) and
 ``theta_source`` are the ECU's echo of what it applied (``ECU_Injection``): with them learning uses
 only cycles whose applied theta is the one railcal sent (:mod:`railcal.daemon.applied`).
+``reset_learning`` (``BENCH_Control.ResetLearning``): its rising edge 0 -> 1 resets the learned state.
 Required inputs may be a bus signal or a fixed value (exhaust p/T and intake O2 often are)."""
 
 BUILTIN_PREFIX = "builtin:"

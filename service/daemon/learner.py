@@ -98,6 +98,8 @@ class Learner:
         """the O2 model refused the inputs of the latest cycle (``Freeze.MODEL_REJECTS`` on the next)"""
         self._rejected_quantity: str | None = None
         self.external_freeze = 0
+        self.resets = 0
+        """learning resets (:meth:`reset_learning`) in this process"""
         self.cycles = 0
         self.last: CycleResult | None = None
 
@@ -168,6 +170,26 @@ class Learner:
     def theta(self) -> float:
         """theta currently in force (held value when frozen; 1.0 before anything was learned)."""
         return self.last.theta if self.last else self.eilc(self.cell).theta
+
+    def reset_learning(self) -> dict[int, float]:
+        """Back to the default: every cell's pattern to theta = 1, the O2 offsets to 0, the
+        diagnostic cleared, and the warm-up of a fresh start (``guard.activation_cycles``). The
+        model, the cell and the auto-gain designs are kept (they are not learned corrections).
+
+        :returns: the learned mean theta per cell before the reset.
+        """
+        before = {c: e.mean_theta() for c, e in self.cells.items()}
+        self.cells.clear()
+        if self.adapter is not None:
+            self.adapter.exhaust_offset = self.adapter.intake_offset = 0.0
+            self.adapter.implausible = False
+        if self.diag is not None:
+            self.diag.clear()
+        self.warmup = WarmUp(self.cfg.guard)
+        self.steady.reset()
+        self.last = None
+        self.resets += 1
+        return before
 
     def restart_after_gap(self) -> None:
         """After a bus outage: the model restarts from its steady state, steadiness and warm-up

@@ -12,8 +12,10 @@ from __future__ import annotations
 import logging
 import math
 import queue
+import signal
 import threading
 import time
+import weakref
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Callable
@@ -40,6 +42,34 @@ if TYPE_CHECKING:  # pyxcp is imported only when a configuration uses XCP (it co
 
 log = logging.getLogger("railcal.daemon")
 
+RESET_SIGNAL = signal.SIGUSR1
+"""``railcal reset-learning --config C`` sends this to the pid in the state directory's lock file.
+
+Why a signal and not the bench frame: the lock file names the one process that owns the learned
+state (flock-verified, so never a stale pid), it works on every route and bus (virtual, a bus
+railcal only listens on, XCP), and it does not impersonate the bench automation: a second sender of
+``BENCH_Control`` would break its E2E counter sequence (learning frozen as implausible) and
+override ``LearnEnable``. The kernel's permission check (root or the daemon's user) is the access
+control. The daemon writes ``takes reset-learning=SIGUSR1`` into the lock file only once its
+handler is installed, so a daemon that cannot take the signal is never sent one (SIGUSR1's default
+action would end it)."""
+_RESET_TARGETS: "weakref.WeakSet[Daemon]" = weakref.WeakSet()
+_reset_handler_installed = False
+
+
+def _on_reset_signal(signum, _frame) -> None:
+    for d in list(_RESET_TARGETS):
+        d.request_reset("SIGUSR1")
+
+
+def _install_reset_handler() -> bool:
+    """Install the process-wide SIGUSR1 handler (main thread only); True when it is in place."""
+    global _reset_handler_installed
+    if not _reset_handler_installed and threading.current_thread() is threading.main_thread():
+        signal.signal(RESET_SIGNAL, _on_reset_signal)
+        _reset_handler_installed = True
+    return _reset_handler_installed
+
 
 
 @dataclass
@@ -52,6 +82,8 @@ class DaemonStats:
     state_save_failures: int = 0
     foreign_frames: int = 0
     """frames with railcal's output IDs that railcal did not send (another node on the bus)"""
+    learning_resets: int = 0
+    """learning resets in this process (ResetLearning rising edge, SIGUSR1 from railcal reset-learning)"""
 
 
 class Daemon:
@@ -87,11 +119,23 @@ class Daemon:
             self.route = route or self.xcp.route
         self.store = StateStore(cfg.state.directory,
                                 StateIdentity.from_config(cfg, getattr(self.route, "frame_id", None)))
-        self.store.lock()  # a second daemon on this directory: StateLockedError (exit 2) naming the holder
+        self.q: queue.SimpleQueue = queue.SimpleQueue()
+        self._reset_pending: str | None = None
+        self._reset_prev: bool | None = None
+        takes = ()
+        if _install_reset_handler():
+            _RESET_TARGETS.add(self)
+            takes = (f"reset-learning={RESET_SIGNAL.name}",)
+        # a second daemon on this directory: StateLockedError (exit 2) naming the holder
+        try:
+            self.store.lock(takes=takes)
+        except BaseException:
+            _RESET_TARGETS.discard(self)
+            raise
         try:
             self._init(cfg, base_dir, dbcs, bus_factory, on_cycle, notifier)
         except BaseException:
-            self.store.unlock()
+            self._release()
             raise
 
     def _init(self, cfg: DaemonConfig, base_dir: Path | None, dbcs: DbcSet,
@@ -134,7 +178,9 @@ class Daemon:
         self.recorder = Recorder(cfg.record)
         self.notifier = notifier or Notifier()
         self.stats = DaemonStats()
-        self.q: queue.SimpleQueue = queue.SimpleQueue()
+        self.resets = report.state.resets if report.state is not None else 0
+        """learning resets of this state directory (persisted with the state)"""
+        self._reset_input = "reset_learning" in cfg.inputs
         self.stop_event = threading.Event()
         self.bus_down = False
         self.last_result: CycleResult | None = None
@@ -177,7 +223,7 @@ class Daemon:
         if self.cfg.bus.interface == "socketcan":
             self.edge.rx_wait_s = INLINE_WAIT_S
         if not self.edge.open_with_backoff(self.stop_event, self._feed_watchdog):
-            self.store.unlock()
+            self._release()
             return 0
         self._status_period = self.cfg.output.status_period_ms / 1000.0
         self._next_theta = self._next_status = time.monotonic()
@@ -242,6 +288,9 @@ class Daemon:
     def _periodic(self, t_end: float | None) -> bool:
         """Work due by the clock (cycle close by time, theta and status periods, watchdog);
         True when ``max_seconds`` is over."""
+        if self._reset_pending is not None:
+            source, self._reset_pending = self._reset_pending, None
+            self.reset_learning(source)
         if self.xcp is not None:
             if self.xcp_source is not None:
                 self.xcp_source.drain(self.chain)  # XCP inputs, on this thread (InputChain is not thread-safe)
@@ -264,7 +313,39 @@ class Daemon:
         if aid in (self._own_ext if msg.is_extended_id else self._own_std):
             self._foreign(msg)
             return
-        self.chain.feed(msg)
+        accepted = self.chain.feed(msg)
+        if self._reset_input and accepted:
+            for ch, value in accepted:
+                if ch.name == "reset_learning":
+                    self._reset_edge(value)
+
+    def _reset_edge(self, value: float) -> None:
+        """``BENCH_Control.ResetLearning``: the rising edge 0 -> 1 resets (DBC: "rising edge 0 to 1
+        acts"). The first value after start or a bus loss only arms it, so a bit held at 1 does not
+        reset again at every restart."""
+        on = value >= 0.5
+        if on and self._reset_prev is False:
+            self.reset_learning("ResetLearning")
+        self._reset_prev = on
+
+    def request_reset(self, source: str) -> None:
+        """Ask the main loop to reset the learned state (signal-safe: a flag and a queue wake-up)."""
+        self._reset_pending = source
+        self.q.put(None)
+
+    def reset_learning(self, source: str) -> None:
+        """Learned state back to the default (theta = 1 in every cell, O2 offsets 0, diagnostic
+        cleared, a fresh warm-up), counted, logged, saved at once and theta 1 sent."""
+        before = self.learner.reset_learning()
+        self.stats.learning_resets += 1
+        self.resets += 1
+        self._last_saved_iteration = -1
+        log.warning("learning reset: learned state back to the default (theta = 1)",
+                    extra={"source": source, "resets": self.resets, "cells": len(before),
+                           "theta_before": {str(c): round(t, 5) for c, t in sorted(before.items())}})
+        self.save_state()
+        self._send_theta()
+        self.notifier.status(self.status_text())
 
     def _foreign(self, msg: can.Message) -> None:
         """A frame with one of our output IDs that we did not send (our socket does not receive
@@ -308,6 +389,7 @@ class Daemon:
 
     def _bus_lost(self) -> None:
         self.bus_down = True
+        self._reset_prev = None  # the ResetLearning edge is armed again by the first value after the gap
         self.learner.external_freeze |= Freeze.BUS
         self.chain.restart_after_gap()
         log.warning("learning frozen: bus lost")
@@ -397,7 +479,7 @@ class Daemon:
     def learned_state(self) -> LearnedState:
         return LearnedState(self.cfg.learning.cycles_per_iteration, self.learner.patterns(),
                             {c: e.updates // self.cfg.learning.cycles_per_iteration
-                             for c, e in self.learner.cells.items()}, self.learner.offsets())
+                             for c, e in self.learner.cells.items()}, self.learner.offsets(), resets=self.resets)
 
     def save_state(self) -> None:
         st = self.learned_state()
@@ -419,12 +501,17 @@ class Daemon:
             self.xcp.close()
         self.edge.close()
         self.recorder.close()
-        self.store.unlock()
+        self._release()
         log.info("stopped", extra={"cycles": self.stats.cycles, "theta": round(self.learner.theta, 5),
                                    "frames_rx": self.edge.stats.rx, "frames_tx": self.edge.stats.tx,
                                    "rejected": self.codec.rejections.total, "kernel_drops": self.edge.stats.kernel_drops,
                                    "e2e_lost": self.e2e_lost_frames(), "missed_cycles": self.assembler.missed_cycles,
                                    "learning_cycles": self.stats.learning_cycles})
+
+    def _release(self) -> None:
+        """Unlock the state directory; no more reset requests for this daemon."""
+        _RESET_TARGETS.discard(self)
+        self.store.unlock()
 
     def e2e_lost_frames(self) -> int:
         """Relevant frames lost on the way, from the gaps in the senders' E2E counters (every check)."""
@@ -441,7 +528,8 @@ class Daemon:
             "learning_cycles": self.stats.learning_cycles, "state_saves": self.stats.state_saves,
             "state_save_failures": self.stats.state_save_failures, "state_save_failing": self.store.failing,
             "state_last_error": self.store.last_error, "foreign_frames": self.stats.foreign_frames,
-            "theta_refused": self.route.refused,
+            "theta_refused": self.route.refused, "learning_resets": self.stats.learning_resets,
+            "resets_total": self.resets,
         })
         if self.xcp is not None:
             out.update(self.xcp.counters())

@@ -7,9 +7,11 @@ Directory layout (every name fixed; the directory itself may be a symlink, as sy
 ``state-a.json``, ``state-b.json``          the two generations (:data:`SLOTS`); ``seq`` goes to ``SLOTS[seq % 2]``
 ``.state-a.json.tmp``, ``.state-b.json.tmp`` a save in progress (a stale one after kill -9 is removed by the next save)
 ``railcal.lock``                            ``flock``-ed by the daemon that owns the directory; holds its pid
+                                            (first line) and the requests it takes (``takes reset-learning=SIGUSR1``)
 ``<slot>.corrupt-<UTC>``                    a generation that failed verification, byte for byte
 ``<slot>.other-<what>-<value>-<UTC>``       a valid generation of another configuration (identity mismatch)
 ``<slot>.refused-<kind>-<UTC>``             a symlink, directory, FIFO, socket or device found in a slot's place
+``<slot>.reset-<UTC>``                      learning set aside by ``railcal reset-learning --state-dir`` (no daemon ran)
 =========================================== =========================================================
 
 ``<UTC>`` is ``YYYYmmddTHHMMSSZ``; a name that exists already gets ``-2``, ``-3``, ...: nothing set
@@ -94,7 +96,7 @@ OFFSET_LIMIT = 0.1
 
 _CELL_KEY = re.compile(r"0|[1-9][0-9]{0,8}")
 _ASIDE_OTHER = re.compile(r"(state-[ab]\.json)\.other-.+")
-_ASIDE_ANY = re.compile(r"state-[ab]\.json\.(other|corrupt|refused|unreadable)-.+")
+_ASIDE_ANY = re.compile(r"state-[ab]\.json\.(other|corrupt|refused|unreadable|reset)-.+")
 _PID_WAIT_S = 0.5
 
 
@@ -279,6 +281,8 @@ class LearnedState:
     seq: int = 0
     saved_at: float = 0.0
     identity: StateIdentity | None = None
+    resets: int = 0
+    """learning resets so far (ResetLearning, ``railcal reset-learning``); written only when > 0"""
 
     def body(self) -> dict:
         """The checksummed body; without an identity it is byte-identical to the pre-identity format."""
@@ -292,6 +296,8 @@ class LearnedState:
         }
         if self.identity is not None:
             b["identity"] = self.identity.to_dict()
+        if self.resets:  # optional key: earlier releases ignore it, states without it read as 0
+            b["resets"] = self.resets
         return b
 
     @classmethod
@@ -347,7 +353,11 @@ class LearnedState:
         t = b.get("saved_at")
         if not _number(t) or not math.isfinite(t) or t < 0:
             raise ValueError(f"saved_at: finite time >= 0 expected, got {t!r}")
-        return cls(n, out_cells, dict(iters), {k: float(v) for k, v in offs.items()}, seq, float(t), identity)
+        resets = b.get("resets", 0)
+        if not isinstance(resets, int) or isinstance(resets, bool) or resets < 0:
+            raise ValueError(f"resets: integer >= 0 expected, got {resets!r}")
+        return cls(n, out_cells, dict(iters), {k: float(v) for k, v in offs.items()}, seq, float(t), identity,
+                   resets)
 
 
 def _cell_map(d: Any, what: str) -> dict[int, Any]:
@@ -608,10 +618,14 @@ class StateStore:
     def locked(self) -> bool:
         return self._lock_fd is not None
 
-    def lock(self) -> "StateStore":
+    def lock(self, takes: tuple[str, ...] = ()) -> "StateStore":
         """Take the directory's exclusive lock (``flock`` on ``railcal.lock``), writing our pid into it.
 
         Idempotent for this store. Held until :meth:`unlock` or the process ends.
+
+        :param takes: requests this process handles, written after the pid as ``takes NAME=HOW``
+            lines (the daemon: ``reset-learning=SIGUSR1``); :func:`lock_holder` reads them, so a
+            tool signals only a holder that says it takes the signal.
 
         :raises StateLockedError: another process (or another store in this one) holds it.
         :raises StateError: the lock file cannot be created, or is not a regular file.
@@ -635,7 +649,7 @@ class StateStore:
             except BlockingIOError:
                 raise StateLockedError(self.dir, _holder_pid(fd)) from None
             os.ftruncate(fd, 0)
-            os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+            os.pwrite(fd, (f"{os.getpid()}\n" + "".join(f"takes {t}\n" for t in takes)).encode(), 0)
         except OSError as exc:
             os.close(fd)
             if isinstance(exc, StateError):
@@ -827,12 +841,93 @@ class StateStore:
             _move_aside(dfd, name, f"refused-{_kind(st.st_mode)}")
 
 
+    # -- reset ------------------------------------------------------------------------------------
+    def set_aside_learning(self, tag: str = "reset") -> list[str]:
+        """Move both generations aside as ``<slot>.<tag>-<UTC>`` (a learning reset with no daemon
+        running): the next start begins at theta = 1; the files are kept, never restored
+        automatically (only ``*.other-*`` files are). Needs the lock (:meth:`lock`).
+
+        :returns: the new names, oldest generation's slot first; empty if nothing was stored.
+        :raises StateError: the store is not locked, or a rename fails.
+        """
+        if self._lock_fd is None:
+            raise _error(errno.ENOLCK, f"{self.dir}: setting learned state aside needs the directory's lock")
+        try:
+            dfd = _open_dir(self.dir)
+        except FileNotFoundError:
+            return []
+        except OSError as exc:
+            raise _error(exc.errno, f"cannot open state directory {self.dir}: {exc.strerror}") from exc
+        moved = []
+        try:
+            for name in SLOTS:
+                try:
+                    os.stat(name, dir_fd=dfd, follow_symlinks=False)
+                except FileNotFoundError:
+                    continue
+                moved.append(_move_aside(dfd, name, tag))
+        except OSError as exc:
+            raise _error(exc.errno, f"cannot set learned state aside in {self.dir}: {exc.strerror}") from exc
+        finally:
+            os.close(dfd)
+        return moved
+
+
+@dataclass(frozen=True)
+class LockHolder:
+    """The process holding a state directory's lock (:func:`lock_holder`).
+
+    :ivar pid: its pid as written in the lock file, None if not recorded.
+    :ivar takes: the requests it handles, ``{"reset-learning": "SIGUSR1"}``.
+    """
+
+    pid: int | None
+    takes: dict[str, str]
+
+
+def lock_holder(directory: Path) -> LockHolder | None:
+    """Who holds ``directory``'s lock, without taking it for more than a moment; None if nobody does.
+
+    Probes with ``flock(LOCK_SH|LOCK_NB)`` on a read-only descriptor: refused means a daemon holds
+    the exclusive lock (its pid and requests are then read from the file); granted means no daemon
+    runs (the probe is released at once). Never creates the lock file.
+
+    :raises StateError: the lock file cannot be read (permissions: run as root or the daemon's user).
+    """
+    path = Path(directory) / LOCK_FILE
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK | os.O_NOCTTY | os.O_CLOEXEC)
+    except FileNotFoundError:
+        return None
+    except OSError as exc:
+        what = "is a symlink; refused" if exc.errno == errno.ELOOP else exc.strerror
+        raise _error(exc.errno, f"cannot read the lock of state directory {directory}: {path}: {what}") from exc
+    try:
+        if not stat.S_ISREG(os.fstat(fd).st_mode):
+            raise _error(errno.EINVAL, f"{path} is not a regular file")
+        try:
+            fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+        except BlockingIOError:
+            pid = _holder_pid(fd)
+            try:
+                lines = os.pread(fd, 4096, 0).decode("ascii", "replace").splitlines()[1:]
+            except OSError:
+                lines = []
+            takes = dict(ln.split(None, 1)[1].split("=", 1) for ln in lines
+                         if ln.startswith("takes ") and "=" in ln)
+            return LockHolder(pid, takes)
+        fcntl.flock(fd, fcntl.LOCK_UN)
+        return None
+    finally:
+        os.close(fd)
+
+
 def _holder_pid(fd: int) -> int | None:
     """The pid in the lock file; the holder writes it right after taking the lock, so wait briefly."""
     deadline = time.monotonic() + _PID_WAIT_S
     while True:
         try:
-            text = os.pread(fd, 32, 0).decode("ascii", "replace").strip()
+            text = (os.pread(fd, 32, 0).decode("ascii", "replace").splitlines() or [""])[0].strip()
         except OSError:
             return None
         if text.isdigit():
