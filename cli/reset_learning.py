@@ -22,8 +22,9 @@ from typing import Annotated, Optional
 
 import typer
 
-from railcal.cli.common import EXIT_FAIL, EXIT_OK, boundary, fail, load_daemon_config
-from railcal.daemon.state import StateStore, lock_holder, newest, read_generations
+from railcal.cli.common import (EXIT_FAIL, EXIT_OK, JsonFile, JsonFlag, boundary, fail, load_daemon_config,
+                                print_json, save_json)
+from railcal.daemon.state import SLOTS, StateStore, lock_holder, newest, read_generations
 
 REQUEST = "reset-learning"
 
@@ -44,13 +45,15 @@ def command(
                                                       "daemon running, its stored state is set aside")] = None,
     timeout: Annotated[float, typer.Option(min=0.1, max=600, help="wait this long for the daemon's confirming "
                                            "save, s")] = 10.0,
+    json_flag: JsonFlag = False,
+    json_file: JsonFile = None,
 ) -> None:
     """Reset the learned state to the default (theta = 1 in every cell, O2 offsets 0, diagnostic cleared).
 
-    A running daemon is asked (SIGUSR1 to the pid in the state directory's lock file) and the
-    command waits until it has saved the reset state. With --state-dir and no daemon running, the
-    stored generations are set aside as state-?.json.reset-<UTC> and their names printed.
-    Exit 0 done, 1 nothing to reset / no daemon, 2 bad input.
+    A running daemon is asked (SIGUSR1 to the pid in the state directory's lock file) and the command
+    waits until it has saved the reset state. With --state-dir and no daemon running, the stored
+    generations are set aside as state-?.json.reset-<UTC> and their names printed.
+    Exit 0 done, 1 nothing to reset / no daemon / no confirmation, 2 bad input.
     """
     if config is None and state_dir is None:
         fail("give --config FILE (reset a running daemon) or --state-dir DIR (also when no daemon runs)")
@@ -63,22 +66,36 @@ def command(
     if directory.exists() and not directory.is_dir():
         fail(f"{directory}: not a directory")
     holder = lock_holder(directory) if directory.is_dir() else None
+    report = {"state_directory": str(directory), "reset": False, "action": "none", "pid": None,
+              "generation": None, "resets": None, "set_aside": [], "message": ""}
     if holder is not None:
-        _ask_daemon(directory, holder, timeout)
-        return
-    if state_dir is None:
-        fail(f"no railcal daemon runs on {directory} (nothing holds its lock); to set its stored state aside, "
-             f"run: railcal reset-learning --state-dir {directory}", EXIT_FAIL)
-    _set_aside(directory)
+        _ask_daemon(directory, holder, timeout, report)
+    elif state_dir is None:
+        report["message"] = (f"no railcal daemon runs on {directory} (nothing holds its lock); to set its stored "
+                             f"state aside, run: railcal reset-learning --state-dir {directory}")
+    else:
+        _set_aside(directory, report)
+    save_json(json_file, report)
+    if json_flag:
+        print_json(report)
+    elif report["reset"]:
+        for path in report["set_aside"]:
+            typer.echo(f"set aside: {path}")
+        typer.echo(report["message"])
+    else:
+        typer.echo(f"error: {report['message']}", err=True)
+    raise typer.Exit(EXIT_OK if report["reset"] else EXIT_FAIL)
 
 
-def _ask_daemon(directory: Path, holder, timeout: float) -> None:
+def _ask_daemon(directory: Path, holder, timeout: float, report: dict) -> None:
     how = holder.takes.get(REQUEST)
+    report["pid"] = holder.pid
     if holder.pid is None:
         fail(f"{directory} is locked by a process whose pid is not recorded; cannot ask it to reset")
     if how is None:
-        fail(f"the daemon (pid {holder.pid}) on {directory} does not take reset requests (an older railcal); "
-             f"stop it and run: railcal reset-learning --state-dir {directory}", EXIT_FAIL)
+        report["message"] = (f"the daemon (pid {holder.pid}) on {directory} does not take reset requests (an older "
+                             f"railcal); stop it and run: railcal reset-learning --state-dir {directory}")
+        return
     sig = getattr(signal.Signals, how, None) if how.startswith("SIG") else None
     if sig is None:
         fail(f"the daemon (pid {holder.pid}) asks for reset requests by {how!r}, which this railcal does not know")
@@ -88,7 +105,8 @@ def _ask_daemon(directory: Path, holder, timeout: float) -> None:
     try:
         os.kill(holder.pid, sig)
     except ProcessLookupError:
-        fail(f"the daemon (pid {holder.pid}) on {directory} has just stopped; run again", EXIT_FAIL)
+        report["message"] = f"the daemon (pid {holder.pid}) on {directory} has just stopped; run again"
+        return
     except PermissionError:
         fail(f"not allowed to signal the daemon (pid {holder.pid}) on {directory}: run as root or as its user")
     deadline = time.monotonic() + timeout
@@ -96,23 +114,29 @@ def _ask_daemon(directory: Path, holder, timeout: float) -> None:
         now = _stored(directory)
         if now is not None and now.seq > seq_before and now.resets > resets_before:
             theta = "theta = 1 in every cell" if not now.cells else f"{len(now.cells)} cells"
-            typer.echo(f"learning reset by the daemon (pid {holder.pid}): {theta}, saved in {directory} "
-                       f"(generation {now.seq}, reset {now.resets})")
-            raise typer.Exit(EXIT_OK)
+            report.update(reset=True, action="daemon", generation=now.seq, resets=now.resets,
+                          message=f"learning reset by the daemon (pid {holder.pid}): {theta}, saved in {directory} "
+                                  f"(generation {now.seq}, reset {now.resets})")
+            return
         time.sleep(0.05)
-    fail(f"asked the daemon (pid {holder.pid}) to reset, but it saved no reset state in {directory} within "
-         f"{timeout:g} s; see its log (journalctl -u railcal) for 'learning reset' or 'state save failed'", EXIT_FAIL)
+    report["message"] = (f"asked the daemon (pid {holder.pid}) to reset, but it saved no reset state in {directory} "
+                         f"within {timeout:g} s; see its log (journalctl -u railcal) for 'learning reset' or "
+                         f"'state save failed'")
 
 
-def _set_aside(directory: Path) -> None:
+def _set_aside(directory: Path, report: dict) -> None:
     if not directory.is_dir():
-        fail(f"nothing to reset: {directory} does not exist", EXIT_FAIL)
+        report["message"] = f"nothing to reset: {directory} does not exist"
+        return
+    if not any(os.path.lexists(directory / name) for name in SLOTS):  # no lock file made where nothing is stored
+        report["message"] = f"nothing to reset: no learned state in {directory}"
+        return
     store = StateStore(directory)
     with store:  # no daemon may start on it meanwhile (a starting one exits 2 naming this pid)
         moved = store.set_aside_learning("reset")
     if not moved:
-        fail(f"nothing to reset: no learned state in {directory}", EXIT_FAIL)
-    for name in moved:
-        typer.echo(f"set aside: {directory / name}")
-    typer.echo(f"learning reset: the next daemon start on {directory} begins at theta = 1 (to undo, copy a "
-               f"set-aside file back to state-a.json while no daemon runs)")
+        report["message"] = f"nothing to reset: no learned state in {directory}"
+        return
+    report.update(reset=True, action="set_aside", set_aside=[str(directory / name) for name in moved],
+                  message=f"learning reset: the next daemon start on {directory} begins at theta = 1 (to undo, "
+                          f"copy a set-aside file back to state-a.json while no daemon runs)")

@@ -5,6 +5,7 @@ the stored state aside when no daemon runs; the diagnostic clears on a reset."""
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 import signal
@@ -165,6 +166,10 @@ def test_reset_learning_command_asks_the_running_daemon_then_sets_aside_without_
     assert not (state_dir / "state-a.json").exists() and not (state_dir / "state-b.json").exists()
     r = railcal("reset-learning", "--state-dir", str(state_dir))
     assert r.returncode == 1 and "nothing to reset" in r.stderr
+    r = railcal("reset-learning", "--state-dir", str(tmp_path), "--json")
+    doc = json.loads(r.stdout)
+    assert r.returncode == 1 and doc["reset"] is False and "no learned state" in doc["message"]
+    assert not (tmp_path / LOCK_FILE).exists(), "no lock file made where nothing is stored"
     # bad input
     r = railcal("reset-learning")
     assert r.returncode == 2 and "give --config" in r.stderr
