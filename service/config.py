@@ -13,7 +13,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field, field_validator, model_validator
+from pydantic import Field, StrictBool, StrictFloat, StrictInt, StrictStr, field_validator, model_validator
 
 from railcal.codec.units import to_si
 from railcal.errors import ConfigError
@@ -79,6 +79,10 @@ class InputSpec(XcpInputSpec):
         return self
 
 
+BUS_RESERVED = {"interface", "bustype", "channel", "bitrate", "fd", "can_filters", "config_context", "context"}
+"""can.Bus arguments ``[bus.options]`` may not set (railcal sets them from their own keys)."""
+
+
 class BusSection(Strict):
     """python-can bus (``can.Bus(interface=..., channel=...)``)."""
 
@@ -90,6 +94,33 @@ class BusSection(Strict):
     kernel_filters: bool = True
     send_retries: int = Field(5, ge=0, le=100)
     reopen_backoff_s: Backoff = Field((0.2, 5.0), description="[first, longest] wait between reopen attempts, s")
+    options: dict[str, StrictBool | StrictInt | StrictFloat | StrictStr] = Field(
+        {}, description="interface-specific keyword arguments passed to can.Bus as they are (see python-can's page "
+        "of the interface), e.g. [bus.options] port = 43113 for udp_multicast, or serial = 12345 for pcan; "
+        "simple values only (string, integer, float, boolean); interface, channel, bitrate, fd and can_filters "
+        "have their own keys")
+
+    @field_validator("options", mode="before")
+    @classmethod
+    def _scalars(cls, v):
+        if isinstance(v, dict):
+            for k, x in v.items():
+                if not isinstance(x, (bool, int, float, str)):
+                    raise ValueError(f"{k}: a simple value (string, integer, float, boolean) expected, "
+                                     f"got {type(x).__name__}")
+        return v
+
+    @field_validator("options")
+    @classmethod
+    def _options(cls, v: dict) -> dict:
+        reserved = sorted(set(v) & BUS_RESERVED)
+        if reserved:
+            raise ValueError(f"{reserved}: set by railcal (bus.interface, bus.channel, bus.bitrate, bus.fd, "
+                             "the input filters), not an interface option")
+        bad = sorted(k for k in v if not k.isidentifier())
+        if bad:
+            raise ValueError(f"{bad}: an option name is a python-can keyword argument (letters, digits, _)")
+        return v
 
 
 class OutputSection(Strict):

@@ -137,7 +137,7 @@ class BusEdge:
     def open(self) -> None:
         """Open the bus. :raises BusError: the interface does not exist or cannot be opened."""
         c = self.cfg
-        kwargs: dict = {"interface": c.interface, "channel": c.channel, "can_filters": self.filters}
+        kwargs: dict = {**c.options, "interface": c.interface, "channel": c.channel, "can_filters": self.filters}
         if c.interface not in ("socketcan", "virtual") and c.bitrate:
             kwargs["bitrate"] = c.bitrate
         if c.fd:

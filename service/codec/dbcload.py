@@ -12,6 +12,20 @@ from railcal.errors import ConfigError
 
 J1939_PGN_MASK = 0x03FFFF00
 """29-bit ID bits that make up the J1939 PGN (priority and source address ignored)."""
+J1939_PDU1_MASK = 0x03FF0000
+"""The bits a PDU1 message (PDU format < 240) is matched on: data page and PDU format. Its PDU
+specific byte is the destination address, so it matches whatever the destination too."""
+J1939_NULL_ADDRESS = 0xFE
+"""The J1939 null source address: DBC files of J1939 ECUs often carry it in place of the sender's."""
+
+
+def j1939_match(frame_id: int) -> tuple[int, int]:
+    """(bits, mask) a received 29-bit ID must satisfy, ``id & mask == bits``, to be the J1939
+    message ``frame_id``: the PGN whatever the priority and source address, and for a PDU1
+    message (PDU format < 240) whatever the destination address as well."""
+    pdu_format = (frame_id >> 16) & 0xFF
+    mask = J1939_PDU1_MASK if pdu_format < 240 else J1939_PGN_MASK
+    return frame_id & mask, mask
 
 
 @dataclass
@@ -37,6 +51,10 @@ class DbcSet:
 
         :raises ConfigError: not found, or defined in several files without ``dbc``.
         """
+        return self.find(name, dbc)[1]
+
+    def find(self, name: str, dbc: str | None = None) -> tuple[Path, Message]:
+        """(file, message) of the message called ``name``; as :meth:`message`."""
         hits = []
         for path, db in self.files:
             if dbc is not None and dbc not in (path.name, str(path)):
@@ -51,4 +69,4 @@ class DbcSet:
         if len(hits) > 1:
             raise ConfigError(f"message {name!r} is defined in several DBC files "
                               f"({', '.join(p.name for p, _ in hits)}): set 'dbc' to choose")
-        return hits[0][1]
+        return hits[0]

@@ -1,8 +1,8 @@
 """Decode received frames into validated SI values of the calibrator's logical inputs.
 
-Per frame: ID lookup (exact, or J1939 PGN ignoring the source address), DLC check, E2E check where
-the message has CRC/Counter signals, signal decode, unit conversion to SI, plausibility range,
-rate-of-change check. Every rejection is counted per input and reason and the value never
+Per frame: ID lookup (exact, or J1939 PGN ignoring the source address, and for PDU1 the
+destination address), DLC check, E2E check where the message has CRC/Counter signals, signal
+decode, unit conversion to SI, plausibility range, rate-of-change check. Every rejection is counted per input and reason and the value never
 reaches the model. A frame is used whole or not at all: when one of its signals fails decoding,
 the finiteness, range or rate check, none of its signals is delivered (each failing signal is
 counted under its reason as before, the frame once in :attr:`Rejections.implausible_frames`), so a
@@ -27,6 +27,7 @@ E2E totals (lost frames, repeats, wrong sequences, CRC errors) are kept by each 
 
 from __future__ import annotations
 
+import logging
 import math
 import random
 from collections import Counter
@@ -37,13 +38,15 @@ from typing import Callable
 import can
 from cantools.database.can import Message
 
-from railcal.codec.dbcload import J1939_PGN_MASK, DbcSet
+from railcal.codec.dbcload import J1939_NULL_ADDRESS, DbcSet, j1939_match
 from railcal.codec.e2e import (Crc8E2EP1, E2EChecker, E2ECounts, E2ESMState, E2EStateMachine, E2EStatus,
                                layout_from_message)
 from railcal.codec.units import Linear, to_si
 from railcal.config import INPUTS, DaemonConfig, InputSpec
 from railcal.errors import ConfigError
 from railcal.numerics.constants import M_EXHAUST, M_O2, AFR_ST, LAMBDA_S
+
+log = logging.getLogger("railcal.codec")
 
 RATE_RESYNC = 3
 """A value that jumps faster than the rate limit is rejected; when the new level persists, its
@@ -162,7 +165,10 @@ class InputCodec:
         self.rejections = Rejections()
         self.unknown_frames = 0
         by_msg: dict[int, FrameDecoder] = {}
-        self._j1939: list[tuple[int, FrameDecoder]] = []
+        self._j1939: list[tuple[int, int, FrameDecoder]] = []
+        """(bits, mask, decoder) of the inputs matched as J1939 (:func:`railcal.codec.dbcload.j1939_match`)"""
+        self.warnings: list[str] = []
+        """hints on the mapping that does not stop it from working (logged, and for check-config)"""
         j1939_decs: list[FrameDecoder] = []
         for name, spec in cfg.inputs.items():
             dim, _, (lo, hi), rate = INPUTS[name]
@@ -176,7 +182,7 @@ class InputCodec:
                 self.fixed[name] = v
                 continue
             try:
-                msg = self.dbcs.message(spec.message, spec.dbc)  # type: ignore[arg-type]
+                dbc_path, msg = self.dbcs.find(spec.message, spec.dbc)  # type: ignore[arg-type]
             except ConfigError as exc:
                 raise ConfigError(f"inputs.{name}.message: {exc}") from None
             try:
@@ -192,6 +198,14 @@ class InputCodec:
                 raise ConfigError(f"inputs.{name}.unit: DBC signal {msg.name}.{sig.name}: {exc}") from None
             if spec.j1939 and not msg.is_extended_frame:
                 raise ConfigError(f"inputs.{name}.j1939: {msg.name} is not a 29-bit message")
+            if (not spec.j1939 and msg.is_extended_frame and msg.frame_id & 0xFF == J1939_NULL_ADDRESS
+                    and not any(msg.name in w for w in self.warnings)):
+                hint = (f"inputs.{name}: {dbc_path.name} message {msg.name} has ID 0x{msg.frame_id:08X}, whose "
+                        f"source address is the J1939 null address 0xFE: the ECU sends it with its own address, "
+                        f"so it would never match; set inputs.{name}.j1939 = true (matched by PGN, any source "
+                        f"address) for every input of {msg.name}")
+                self.warnings.append(hint)
+                log.warning("configuration", extra={"warning": hint})
             timeout = spec.timeout_ms / 1000.0 if spec.timeout_ms else 5.0 * (msg.cycle_time or 100) / 1000.0
             ch = Channel(name, sig.name, conv, spec.min if spec.min is not None else lo,
                          spec.max if spec.max is not None else hi,
@@ -212,7 +226,7 @@ class InputCodec:
                 by_msg[id(msg)] = dec
             if spec.j1939 and dec not in j1939_decs:
                 j1939_decs.append(dec)
-                self._j1939.append((msg.frame_id & J1939_PGN_MASK, dec))
+                self._j1939.append((*j1939_match(msg.frame_id), dec))
             dec.channels.append(ch)
         for dec in by_msg.values():
             # a frame's other values go in before its cycle counter closes the cycle, whatever the
@@ -248,8 +262,8 @@ class InputCodec:
         out = []
         for fid, ext in self._exact_keys:
             out.append({"can_id": fid, "can_mask": 0x1FFFFFFF if ext else 0x7FF, "extended": ext})
-        for pgn_bits, _ in self._j1939:
-            out.append({"can_id": pgn_bits, "can_mask": J1939_PGN_MASK, "extended": True})
+        for bits, mask, _ in self._j1939:
+            out.append({"can_id": bits, "can_mask": mask, "extended": True})
         return out
 
     def lookup(self, arbitration_id: int, extended: bool) -> FrameDecoder | None:
@@ -261,8 +275,8 @@ class InputCodec:
         except KeyError:
             dec = None
             if extended:
-                for pgn_bits, d in self._j1939:
-                    if arbitration_id & J1939_PGN_MASK == pgn_bits:
+                for bits, mask, d in self._j1939:
+                    if arbitration_id & mask == bits:
                         dec = d
                         break
             if len(self._by_key) < 4096:  # cache misses too, bounded against ID floods
