@@ -104,7 +104,8 @@ class LearningSection(Strict):
         (-1.2, -1.2), description="(L, K) of eq 39, or 'auto' to design them from criterion (54)")
     cycles_per_iteration: int = Field(10, ge=1, le=1000)
     lead: int | Literal["auto"] = Field(
-        1, description="error lead in cycles (>= 1); 'auto' = 1 + the lambda transport delay (SPEC 6.7)")
+        1, description="error lead in cycles (>= 1); 'auto' = 1 + the lambda transport delay (SPEC 6.7), in the "
+        "daemon plus the measured latch delay (the ECU's echo with its cycle reference; hysteresis, logged)")
     theta_min: float = Field(0.8, gt=0, le=1)
     theta_max: float = Field(1.25, ge=1, le=10)
     max_step_per_iteration: float = Field(0.05, gt=0, description="largest |theta(k) - theta(k-N)|")

@@ -24,6 +24,13 @@ from dataclasses import dataclass
 
 ON_TIME_WINDOW = 100
 """Cycles over which the share of answers on time is reported."""
+LATCH_MIN_ECHOES = 50
+"""Echoes with a cycle reference needed before the latch delay is judged (``lead = "auto"``)."""
+LATCH_HYSTERESIS = 0.2
+"""The measured latch delay moves from n to n + 1 cycles when the mean delay of the answers used
+exceeds n + 0.5 + this, and back when it falls below n + 0.5 - this: a late share wandering around
+one half (a latch right at the answer's arrival) does not toggle the lead every few cycles."""
+MAX_LATCH_CYCLES = 4
 
 
 @dataclass(slots=True)
@@ -55,6 +62,10 @@ class AppliedTracker:
         self._sent: dict[int, float] = {}
         self._echo: dict[int, tuple[float, int | None, bool]] = {}
         self._on_time: deque[bool] = deque(maxlen=ON_TIME_WINDOW)
+        self._delays: deque[int] = deque(maxlen=ON_TIME_WINDOW)
+        self.latch_cycles = 0
+        """measured latch delay: cycles between the injection an answer was meant for and the one
+        that used it (0 = on time), with :data:`LATCH_HYSTERESIS`"""
         self.checked = 0
         self.differs = 0
         self.unknown = 0
@@ -74,6 +85,25 @@ class AppliedTracker:
         self._echo[cycle] = (applied, ref, from_railcal)
         if ref is not None and from_railcal:
             self._on_time.append(ref % self.mod == cycle % self.mod)
+            delay = (cycle - ref) % self.mod
+            if delay <= MAX_LATCH_CYCLES:  # beyond: an answer from before a gap, not a latch delay
+                self._delays.append(delay)
+                self._judge_latch()
+
+    def _judge_latch(self) -> None:
+        if len(self._delays) < LATCH_MIN_ECHOES:
+            return
+        mean = sum(self._delays) / len(self._delays)
+        n = self.latch_cycles
+        if mean > n + 0.5 + LATCH_HYSTERESIS:
+            self.latch_cycles = min(round(mean), MAX_LATCH_CYCLES)
+        elif n > 0 and mean < n - 0.5 - LATCH_HYSTERESIS:
+            self.latch_cycles = max(round(mean), 0)
+
+    @property
+    def mean_delay(self) -> float | None:
+        """Mean latch delay of the last answers used, cycles (None before any echo with a reference)."""
+        return sum(self._delays) / len(self._delays) if self._delays else None
 
     def _forget(self, cycle: int) -> None:
         for d in (self._sent, self._echo):
@@ -111,4 +141,5 @@ class AppliedTracker:
 
     def counters(self) -> dict:
         return {"applied_checked": self.checked, "applied_differs": self.differs,
-                "applied_unknown": self.unknown, "answers_late": self.late, "on_time_share": self.on_time_share}
+                "applied_unknown": self.unknown, "answers_late": self.late, "on_time_share": self.on_time_share,
+                "latch_delay_cycles": self.latch_cycles, "latch_delay_mean": self.mean_delay}

@@ -171,6 +171,16 @@ class Learner:
         """theta currently in force (held value when frozen; 1.0 before anything was learned)."""
         return self.last.theta if self.last else self.eilc(self.cell).theta
 
+    def set_lead(self, lead: int) -> int:
+        """Change the error lead of eq (39) in every cell (``lead = "auto"`` following the measured
+        actuation delay); clamped to 1..N. The stored errors stay: the lead only chooses which of
+        them drives the update. Returns the lead now in force."""
+        lead = min(max(int(lead), 1), self.settings.cycles_per_iteration)
+        self.settings = replace(self.settings, lead=lead)
+        for e in self.cells.values():
+            e.s = replace(e.s, lead=lead)
+        return lead
+
     def reset_learning(self) -> dict[int, float]:
         """Back to the default: every cell's pattern to theta = 1, the O2 offsets to 0, the
         diagnostic cleared, and the warm-up of a fresh start (``guard.activation_cycles``). The

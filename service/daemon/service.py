@@ -181,6 +181,8 @@ class Daemon:
         self.resets = report.state.resets if report.state is not None else 0
         """learning resets of this state directory (persisted with the state)"""
         self._reset_input = "reset_learning" in cfg.inputs
+        self._lead_auto = cfg.learning.lead == "auto"
+        self._latch_cycles = 0
         self.stop_event = threading.Event()
         self.bus_down = False
         self.last_result: CycleResult | None = None
@@ -366,6 +368,8 @@ class Daemon:
         st = self.stats
         st.cycles += 1
         st.learning_cycles += res.learning
+        if self._lead_auto:
+            self._follow_latch()
         rej = self.learner.model_rejections
         self._model_rejected_last = rej != self._model_rejections_seen
         if self._model_rejected_last:
@@ -386,6 +390,24 @@ class Daemon:
         self.recorder.cycle(res, sample)
         if self.on_cycle is not None:
             self.on_cycle(res, sample)
+
+    def _follow_latch(self) -> None:
+        """``lead = "auto"``: 1 + the lambda transport delay + the measured latch delay (cycles an
+        answer reaches the injection after the one it was meant for; from the echo's cycle
+        reference, :attr:`railcal.daemon.applied.AppliedTracker.latch_cycles`, with hysteresis)."""
+        applied = self.chain.applied
+        if applied is None or not self.chain.applied_ref:
+            return
+        latch = applied.latch_cycles
+        if latch == self._latch_cycles:
+            return
+        base = self.cfg.learning.resolved_lead(self.cfg.model.sensor_delay_cycles)
+        old = self.learner.settings.lead
+        lead = self.learner.set_lead(base + latch)
+        self._latch_cycles = latch
+        log.info("lead follows the measured latch delay",
+                 extra={"lead": lead, "lead_before": old, "latch_delay_cycles": latch,
+                        "mean_delay": round(applied.mean_delay or 0.0, 3), "on_time_share": applied.on_time_share})
 
     def _bus_lost(self) -> None:
         self.bus_down = True
@@ -529,6 +551,7 @@ class Daemon:
             "state_save_failures": self.stats.state_save_failures, "state_save_failing": self.store.failing,
             "state_last_error": self.store.last_error, "foreign_frames": self.stats.foreign_frames,
             "theta_refused": self.route.refused, "learning_resets": self.stats.learning_resets,
+            "lead": self.learner.settings.lead,
             "resets_total": self.resets,
         })
         if self.xcp is not None:
