@@ -13,6 +13,8 @@ import math
 from collections import deque
 from dataclasses import dataclass, field
 
+import numpy as np
+
 from railcal.numerics.constants import Y_O2_AIR
 
 
@@ -161,3 +163,57 @@ class CorrectionDiagnostic:
     def clear(self) -> None:
         self.active, self.reason, self._count = False, "", 0
         self._means.clear()
+
+    def describe(self) -> str:
+        """The rule in words (a reason when none was recorded)."""
+        b_lo, b_hi = self.band
+        lo, hi = self.bounds
+        return (f"implausible correction (learned theta outside [{b_lo:.3g}, {b_hi:.3g}] or theta at its bounds "
+                f"{lo:g}..{hi:g}) for {self.debounce_cycles} cycles")
+
+
+class DiagnosticArrays:
+    """:class:`CorrectionDiagnostic` for ``runs`` independent closed loops at once (the offline
+    ensemble on arrays of seeds): the same band, bound, trend and debounce rules, per run, cycle
+    for cycle identical to ``runs`` scalar diagnostics fed the same values.
+
+    :param diag: the rules (limit, debounce, bounds).
+    :param runs: how many loops.
+    """
+
+    def __init__(self, diag: CorrectionDiagnostic, runs: int) -> None:
+        self.diag = diag
+        self.active = np.zeros(runs, dtype=bool)
+        self.count = np.zeros(runs, dtype=np.int64)
+        self._hist = np.zeros((runs, TREND_CYCLES))
+        self._n = np.zeros(runs, dtype=np.int64)
+        self._pos = np.zeros(runs, dtype=np.int64)
+        self._idx = np.arange(runs)
+
+    def update(self, theta, theta_mean, learn):
+        """One cycle: per run the theta applied, the learned mean, and whether it learned (only
+        learning runs are judged, as :meth:`CorrectionDiagnostic.update` is called only then).
+        Returns :attr:`active`."""
+        d = self.diag
+        lo, hi = d.bounds
+        b_lo, b_hi = d.band
+        idx, pos = self._idx, self._pos
+        trend = np.where(self._n >= TREND_CYCLES, theta_mean - self._hist[idx, pos], 0.0)
+        self._hist[idx, pos] = np.where(learn, theta_mean, self._hist[idx, pos])
+        self._pos = np.where(learn, (pos + 1) % TREND_CYCLES, pos)
+        self._n = np.where(learn, np.minimum(self._n + 1, TREND_CYCLES), self._n)
+        below, above = theta_mean < b_lo, theta_mean > b_hi
+        far = (below & (trend < -TREND)) | (above & (trend > TREND))
+        bound = ((theta <= lo + 1e-9) | (theta >= hi - 1e-9) | (theta_mean <= lo + BOUND_MARGIN)
+                 | (theta_mean >= hi - BOUND_MARGIN))
+        bad = below | above | bound
+        self.count = np.where(learn, np.where(bad, self.count + 1, 0), self.count)
+        self.active |= learn & bad & ((self.count >= d.debounce_cycles) | far)
+        return self.active
+
+    def clear(self, mask) -> None:
+        """:meth:`CorrectionDiagnostic.clear` for the runs in ``mask``."""
+        self.active[mask] = False
+        self.count[mask] = 0
+        self._n[mask] = 0
+        self._pos[mask] = 0

@@ -111,3 +111,36 @@ def test_trend_rule_latches_a_fast_outward_drift_at_once():
     for i in range(10):
         d.update(0.9, 0.9, cell=0)
     assert not d.update(0.81, 0.81, cell=1)
+
+
+def test_array_form_is_the_scalar_diagnostic_run_by_run():
+    """railcal.sim.offline's ensemble judges many seeds at once: DiagnosticArrays must latch on the
+    same cycle as one CorrectionDiagnostic per seed."""
+    from railcal.numerics.adaptation import DiagnosticArrays
+
+    rng = np.random.default_rng(7)
+    runs, n = 40, 400
+    # learned means drifting out of the band at different speeds, with noise; some honest
+    drift = rng.uniform(-0.002, 0.002, runs)
+    mean = 1.0 + np.cumsum(np.tile(drift, (n, 1)), axis=0) + rng.normal(0, 0.003, (n, runs))
+    theta = np.clip(mean + rng.normal(0, 0.02, (n, runs)), 0.8, 1.25)
+    learn = rng.random((n, runs)) < 0.9
+    scalars = [CorrectionDiagnostic(debounce_cycles=20) for _ in range(runs)]
+    arrays = DiagnosticArrays(CorrectionDiagnostic(debounce_cycles=20), runs)
+    first_s, first_a = np.full(runs, -1), np.full(runs, -1)
+    for k in range(n):
+        if k == 200:  # a clear halfway (an overrun adaptation) for every other run
+            for i in range(0, runs, 2):
+                scalars[i].clear()
+            arrays.clear(np.arange(runs) % 2 == 0)
+        act = arrays.update(theta[k], mean[k], learn[k])
+        for i, d in enumerate(scalars):
+            if learn[k, i]:
+                d.update(theta[k, i], mean[k, i])
+            if d.active and first_s[i] < 0:
+                first_s[i] = k
+            if act[i] and first_a[i] < 0:
+                first_a[i] = k
+        assert [d.active for d in scalars] == act.tolist(), k
+    assert (first_s >= 0).sum() > 10 and (first_s < 0).sum() > 3  # both kinds of run were there
+    assert np.array_equal(first_s, first_a)
