@@ -18,13 +18,22 @@ import os
 import signal
 import time
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated, Any
 
 import typer
 
-from railcal.cli.common import (EXIT_FAIL, EXIT_OK, JsonFile, JsonFlag, boundary, fail, load_daemon_config,
-                                print_json, save_json)
-from railcal.daemon.state import SLOTS, StateStore, lock_holder, newest, read_generations
+from railcal.cli.common import (
+    EXIT_FAIL,
+    EXIT_OK,
+    JsonFile,
+    JsonFlag,
+    boundary,
+    fail,
+    load_daemon_config,
+    print_json,
+    save_json,
+)
+from railcal.daemon.state import SLOTS, LockHolder, StateStore, lock_holder, newest, read_generations
 
 REQUEST = "reset-learning"
 
@@ -39,9 +48,9 @@ def _stored(directory: Path):
 
 @boundary
 def command(
-    config: Annotated[Optional[Path], typer.Option("--config", "-c", help="daemon configuration (TOML): its "
+    config: Annotated[Path | None, typer.Option("--config", "-c", help="daemon configuration (TOML): its "
                                                    "state.directory")] = None,
-    state_dir: Annotated[Optional[Path], typer.Option(help="the state directory (overrides the config's); with no "
+    state_dir: Annotated[Path | None, typer.Option(help="the state directory (overrides the config's); with no "
                                                       "daemon running, its stored state is set aside")] = None,
     timeout: Annotated[float, typer.Option(min=0.1, max=600, help="wait this long for the daemon's confirming "
                                            "save, s")] = 10.0,
@@ -61,12 +70,13 @@ def command(
     if config is not None:
         cfg = load_daemon_config(config)
         if directory is None:
-            directory = cfg.state.directory if cfg.state.directory.is_absolute() else config.parent / cfg.state.directory
+            sd = cfg.state.directory
+            directory = sd if sd.is_absolute() else config.parent / sd
     assert directory is not None
     if directory.exists() and not directory.is_dir():
         fail(f"{directory}: not a directory")
     holder = lock_holder(directory) if directory.is_dir() else None
-    report = {"state_directory": str(directory), "reset": False, "action": "none", "pid": None,
+    report: dict[str, Any] = {"state_directory": str(directory), "reset": False, "action": "none", "pid": None,
               "generation": None, "resets": None, "set_aside": [], "message": ""}
     if holder is not None:
         _ask_daemon(directory, holder, timeout, report)
@@ -87,23 +97,23 @@ def command(
     raise typer.Exit(EXIT_OK if report["reset"] else EXIT_FAIL)
 
 
-def _ask_daemon(directory: Path, holder, timeout: float, report: dict) -> None:
+def _ask_daemon(directory: Path, holder: LockHolder, timeout: float, report: dict[str, Any]) -> None:
     how = holder.takes.get(REQUEST)
-    report["pid"] = holder.pid
-    if holder.pid is None:
+    report["pid"] = pid = holder.pid
+    if pid is None:
         fail(f"{directory} is locked by a process whose pid is not recorded; cannot ask it to reset")
     if how is None:
         report["message"] = (f"the daemon (pid {holder.pid}) on {directory} does not take reset requests (an older "
                              f"railcal); stop it and run: railcal reset-learning --state-dir {directory}")
         return
-    sig = getattr(signal.Signals, how, None) if how.startswith("SIG") else None
-    if sig is None:
+    if how not in signal.Signals.__members__:
         fail(f"the daemon (pid {holder.pid}) asks for reset requests by {how!r}, which this railcal does not know")
+    sig = signal.Signals[how]
     before = _stored(directory)
     resets_before = before.resets if before is not None else 0
     seq_before = before.seq if before is not None else -1
     try:
-        os.kill(holder.pid, sig)
+        os.kill(pid, sig)
     except ProcessLookupError:
         report["message"] = f"the daemon (pid {holder.pid}) on {directory} has just stopped; run again"
         return
@@ -124,7 +134,7 @@ def _ask_daemon(directory: Path, holder, timeout: float, report: dict) -> None:
                          f"'state save failed'")
 
 
-def _set_aside(directory: Path, report: dict) -> None:
+def _set_aside(directory: Path, report: dict[str, Any]) -> None:
     if not directory.is_dir():
         report["message"] = f"nothing to reset: {directory} does not exist"
         return

@@ -2,12 +2,12 @@
 
 Per frame: ID lookup (exact, or J1939 PGN ignoring the source address, and for PDU1 the
 destination address), DLC check, E2E check where the message has CRC/Counter signals, signal
-decode, unit conversion to SI, plausibility range, rate-of-change check. Every rejection is counted per input and reason and the value never
-reaches the model. A frame is used whole or not at all: when one of its signals fails decoding,
-the finiteness, range or rate check, none of its signals is delivered (each failing signal is
-counted under its reason as before, the frame once in :attr:`Rejections.implausible_frames`), so a
-forged frame with a valid E2E protection but an implausible value cannot slip its other signals
-(e.g. the cycle counter) through.
+decode, unit conversion to SI, plausibility range, rate-of-change check. Every rejection is
+counted per input and reason and the value never reaches the model. A frame is used whole or not
+at all: when one of its signals fails decoding, the finiteness, range or rate check, none of its
+signals is delivered (each failing signal is counted under its reason as before, the frame once
+in :attr:`Rejections.implausible_frames`), so a forged frame with a valid E2E protection but an
+implausible value cannot slip its other signals (e.g. the cycle counter) through.
 
 Fast path: at start-up each subscribed message gets a decoder generated from its cantools signal
 definitions (shifts and masks on one ``int.from_bytes`` of the payload, the DBC scale and offset,

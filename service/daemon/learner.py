@@ -15,6 +15,7 @@ import logging
 import math
 import threading
 from dataclasses import dataclass, replace
+from typing import Any
 
 from railcal.config import DaemonConfig
 from railcal.daemon.assembler import CycleSample
@@ -341,7 +342,7 @@ class Learner:
             self._rejected_quantity = exc.quantity
 
 
-def _loggable(v: object) -> object:
+def _loggable(v: Any) -> Any:
     """A rejected value for the log: floats to 6 significant digits, anything else as is."""
     if isinstance(v, float):
         return float(f"{v:.6g}")

@@ -53,7 +53,7 @@ override ``LearnEnable``. The kernel's permission check (root or the daemon's us
 control. The daemon writes ``takes reset-learning=SIGUSR1`` into the lock file only once its
 handler is installed, so a daemon that cannot take the signal is never sent one (SIGUSR1's default
 action would end it)."""
-_RESET_TARGETS: "weakref.WeakSet[Daemon]" = weakref.WeakSet()
+_RESET_TARGETS: weakref.WeakSet[Daemon] = weakref.WeakSet()
 _reset_handler_installed = False
 
 

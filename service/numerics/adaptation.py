@@ -14,6 +14,7 @@ from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
+from numpy.typing import NDArray
 
 from railcal.numerics.constants import Y_O2_AIR
 
@@ -78,7 +79,8 @@ DEFAULT_BAND = (0.82, 1.23)
 settle anywhere in [0.85, 1.20]; the band leaves 0.03 beyond either end for the noise of the
 learned mean (its 10-cycle mean wanders +/-0.015 with auto gains at the designed O2 noise) and the
 transients of convergence, and catches paper case 2's intake-O2 bias (theta heading to 0.73)
-when the learned mean passes 0.82 (latched at cycle 225 with L = K = -1.2, 146 with auto gains; theta never below 0.80)."""
+when the learned mean passes 0.82 (latched at cycle 225 with L = K = -1.2, 146 with auto gains;
+theta never below 0.80)."""
 TREND_CYCLES = 10
 TREND = 0.01
 """A learned mean outside the band that still moves outward by more than this over the last
@@ -91,7 +93,7 @@ BOUND_MARGIN = 0.005
 holds the pattern there (with a per-cycle pattern only part of the cycles touch the clamp)."""
 
 
-def diagnostic_band(limit: "float | tuple[float, float]") -> tuple[float, float]:
+def diagnostic_band(limit: float | tuple[float, float]) -> tuple[float, float]:
     """The plausible band of the learned theta: ``limit`` as [low, high], or ``x`` as [1 - x, 1 + x]."""
     if isinstance(limit, (int, float)):
         return 1.0 - float(limit), 1.0 + float(limit)
@@ -124,7 +126,7 @@ class CorrectionDiagnostic:
     latches: int = 0
     """how often it latched since the process started"""
     _count: int = field(default=0, repr=False)
-    _means: deque = field(default_factory=lambda: deque(maxlen=TREND_CYCLES), repr=False)
+    _means: deque[float] = field(default_factory=lambda: deque(maxlen=TREND_CYCLES), repr=False)
     _cell: int | None = field(default=None, repr=False)
 
     @property
@@ -190,7 +192,8 @@ class DiagnosticArrays:
         self._pos = np.zeros(runs, dtype=np.int64)
         self._idx = np.arange(runs)
 
-    def update(self, theta, theta_mean, learn):
+    def update(self, theta: NDArray[np.float64], theta_mean: NDArray[np.float64],
+               learn: NDArray[np.bool_]) -> NDArray[np.bool_]:
         """One cycle: per run the theta applied, the learned mean, and whether it learned (only
         learning runs are judged, as :meth:`CorrectionDiagnostic.update` is called only then).
         Returns :attr:`active`."""
@@ -211,7 +214,7 @@ class DiagnosticArrays:
         self.active |= learn & bad & ((self.count >= d.debounce_cycles) | far)
         return self.active
 
-    def clear(self, mask) -> None:
+    def clear(self, mask: NDArray[np.bool_]) -> None:
         """:meth:`CorrectionDiagnostic.clear` for the runs in ``mask``."""
         self.active[mask] = False
         self.count[mask] = 0

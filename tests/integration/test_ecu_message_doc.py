@@ -7,10 +7,10 @@ import re
 import subprocess
 import sys
 
+from conftest import ROOT, subprocess_env
+
 from railcal.config import load_config
 from railcal.daemon.preflight import preflight
-
-from conftest import ROOT, subprocess_env
 
 DOC = ROOT / "docs" / "ecu-message.md"
 ENGINE_DBC = ROOT / "tests" / "data" / "j1939-engine.dbc"

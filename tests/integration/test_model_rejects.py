@@ -6,10 +6,10 @@ from __future__ import annotations
 
 import logging
 
-from railcal.daemon.guard import Freeze
-
 from conftest import daemon_config
 from test_stale_freeze import Bench
+
+from railcal.daemon.guard import Freeze
 
 
 class GaugeBench(Bench):

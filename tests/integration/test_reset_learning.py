@@ -14,15 +14,20 @@ import sys
 import time
 
 import can
-import pytest
-
-from railcal.config import InputSpec, load_config
-from railcal.daemon.learner import Learner
-from railcal.daemon.state import LOCK_FILE, LearnedState, StateIdentity, StateStore, lock_holder, newest, read_generations
-from railcal.sim.ecu import EcuSimulator
-
 from conftest import BENCH_TOML, ECU_SPEED, Capture, daemon_config, running_daemon, subprocess_env, wait_until
 from test_stale_freeze import Bench
+
+from railcal.config import InputSpec, load_config
+from railcal.daemon.state import (
+    LOCK_FILE,
+    LearnedState,
+    StateIdentity,
+    StateStore,
+    lock_holder,
+    newest,
+    read_generations,
+)
+from railcal.sim.ecu import EcuSimulator
 
 THETA_ID = 0x3A0
 RAILCAL = [sys.executable, "-m", "railcal.cli.app"]
@@ -67,7 +72,8 @@ def test_rising_edge_of_reset_learning_resets_once_saves_and_learns_again(scenar
     rec = [r for r in caplog.records if r.getMessage().startswith("learning reset")]
     assert len(rec) == 1 and rec[0].source == "ResetLearning" and rec[0].cells == 1
     assert abs(rec[0].theta_before["0"] - 1.0) > 0.01, "nothing learned before the reset: it would prove nothing"
-    thetas = [bench_db.decode_message(m.arbitration_id, m.data)["Theta"] for m in frames if m.arbitration_id == THETA_ID]
+    thetas = [bench_db.decode_message(m.arbitration_id, m.data)["Theta"] for m in frames
+              if m.arbitration_id == THETA_ID]
     learned = max(range(len(thetas)), key=lambda i: abs(thetas[i] - 1.0) if i < len(thetas) // 2 else 0)
     assert any(t == 1.0 for t in thetas[learned:]), "theta 1 sent after the reset"
     # learning started again after a fresh warm-up and the reset count is in the saved state

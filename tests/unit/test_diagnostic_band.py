@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from pydantic import ValidationError
 
 from railcal.errors import ConfigError
 from railcal.numerics.adaptation import DEFAULT_BAND, CorrectionDiagnostic, diagnostic_band
@@ -94,7 +95,7 @@ def test_diagnostic_limit_validated():
     assert LearningSection(diagnostic_limit=[0.8, 1.3]).diagnostic_limit == (0.8, 1.3)
     assert LearningSection(diagnostic_limit=0.2).diagnostic_limit == 0.2
     for bad in ([1.1, 1.3], [0.8, 0.9], 1.0, 0.0):
-        with pytest.raises(Exception):
+        with pytest.raises(ValidationError):
             LearningSection(diagnostic_limit=bad)
     with pytest.raises(ConfigError):
         load_scenario("paper-case2").updated(learning={"diagnostic_limit": [1.2, 0.9]})
@@ -108,7 +109,7 @@ def test_trend_rule_latches_a_fast_outward_drift_at_once():
     d = CorrectionDiagnostic(debounce_cycles=20)  # beyond the band but not moving: the debounce
     assert not any(d.update(0.81, 0.81) for _ in range(19)) and d.update(0.81, 0.81)
     d = CorrectionDiagnostic(debounce_cycles=20)  # a cell change restarts the trend
-    for i in range(10):
+    for _ in range(10):
         d.update(0.9, 0.9, cell=0)
     assert not d.update(0.81, 0.81, cell=1)
 
