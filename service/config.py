@@ -13,7 +13,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field, field_validator, model_validator
+from pydantic import Field, StrictBool, StrictFloat, StrictInt, StrictStr, field_validator, model_validator
 
 from railcal.codec.units import to_si
 from railcal.errors import ConfigError
@@ -35,6 +35,7 @@ INPUTS: dict[str, tuple[str, bool, tuple[float, float], float | None]] = {
     "cycle_counter": ("count", False, (0.0, math.inf), None),
     "lambda_state": ("count", False, (0.0, math.inf), None),
     "learn_enable": ("count", False, (0.0, math.inf), None),
+    "reset_learning": ("count", False, (0.0, math.inf), None),
     "theta_applied": ("ratio", False, (0.0, 10.0), None),
     "theta_applied_ref": ("count", False, (0.0, math.inf), None),
     "theta_source": ("count", False, (0.0, math.inf), None),
@@ -43,6 +44,7 @@ INPUTS: dict[str, tuple[str, bool, tuple[float, float], float | None]] = {
 ``theta_applied`` (a factor), ``theta_applied_ref`` (the cycle reference of the answer used) and
 ``theta_source`` are the ECU's echo of what it applied (``ECU_Injection``): with them learning uses
 only cycles whose applied theta is the one railcal sent (:mod:`railcal.daemon.applied`).
+``reset_learning`` (``BENCH_Control.ResetLearning``): its rising edge 0 -> 1 resets the learned state.
 Required inputs may be a bus signal or a fixed value (exhaust p/T and intake O2 often are)."""
 
 BUILTIN_PREFIX = "builtin:"
@@ -77,6 +79,10 @@ class InputSpec(XcpInputSpec):
         return self
 
 
+BUS_RESERVED = {"interface", "bustype", "channel", "bitrate", "fd", "can_filters", "config_context", "context"}
+"""can.Bus arguments ``[bus.options]`` may not set (railcal sets them from their own keys)."""
+
+
 class BusSection(Strict):
     """python-can bus (``can.Bus(interface=..., channel=...)``)."""
 
@@ -88,6 +94,33 @@ class BusSection(Strict):
     kernel_filters: bool = True
     send_retries: int = Field(5, ge=0, le=100)
     reopen_backoff_s: Backoff = Field((0.2, 5.0), description="[first, longest] wait between reopen attempts, s")
+    options: dict[str, StrictBool | StrictInt | StrictFloat | StrictStr] = Field(
+        {}, description="interface-specific keyword arguments passed to can.Bus as they are (see python-can's page "
+        "of the interface), e.g. [bus.options] port = 43113 for udp_multicast, or serial = 12345 for pcan; "
+        "simple values only (string, integer, float, boolean); interface, channel, bitrate, fd and can_filters "
+        "have their own keys")
+
+    @field_validator("options", mode="before")
+    @classmethod
+    def _scalars(cls, v):
+        if isinstance(v, dict):
+            for k, x in v.items():
+                if not isinstance(x, (bool, int, float, str)):
+                    raise ValueError(f"{k}: a simple value (string, integer, float, boolean) expected, "
+                                     f"got {type(x).__name__}")
+        return v
+
+    @field_validator("options")
+    @classmethod
+    def _options(cls, v: dict) -> dict:
+        reserved = sorted(set(v) & BUS_RESERVED)
+        if reserved:
+            raise ValueError(f"{reserved}: set by railcal (bus.interface, bus.channel, bus.bitrate, bus.fd, "
+                             "the input filters), not an interface option")
+        bad = sorted(k for k in v if not k.isidentifier())
+        if bad:
+            raise ValueError(f"{bad}: an option name is a python-can keyword argument (letters, digits, _)")
+        return v
 
 
 class OutputSection(Strict):

@@ -15,6 +15,7 @@ import logging
 import math
 import threading
 from dataclasses import dataclass, replace
+from typing import Any
 
 from railcal.config import DaemonConfig
 from railcal.daemon.assembler import CycleSample
@@ -94,7 +95,12 @@ class Learner:
         self.pred: SensorModel | None = None
         self.model_rejections = 0
         self.last_model_error: str | None = None
+        self.model_rejected = False
+        """the O2 model refused the inputs of the latest cycle (``Freeze.MODEL_REJECTS`` on the next)"""
+        self._rejected_quantity: str | None = None
         self.external_freeze = 0
+        self.resets = 0
+        """learning resets (:meth:`reset_learning`) in this process"""
         self.cycles = 0
         self.last: CycleResult | None = None
 
@@ -166,6 +172,36 @@ class Learner:
         """theta currently in force (held value when frozen; 1.0 before anything was learned)."""
         return self.last.theta if self.last else self.eilc(self.cell).theta
 
+    def set_lead(self, lead: int) -> int:
+        """Change the error lead of eq (39) in every cell (``lead = "auto"`` following the measured
+        actuation delay); clamped to 1..N. The stored errors stay: the lead only chooses which of
+        them drives the update. Returns the lead now in force."""
+        lead = min(max(int(lead), 1), self.settings.cycles_per_iteration)
+        self.settings = replace(self.settings, lead=lead)
+        for e in self.cells.values():
+            e.s = replace(e.s, lead=lead)
+        return lead
+
+    def reset_learning(self) -> dict[int, float]:
+        """Back to the default: every cell's pattern to theta = 1, the O2 offsets to 0, the
+        diagnostic cleared, and the warm-up of a fresh start (``guard.activation_cycles``). The
+        model, the cell and the auto-gain designs are kept (they are not learned corrections).
+
+        :returns: the learned mean theta per cell before the reset.
+        """
+        before = {c: e.mean_theta() for c, e in self.cells.items()}
+        self.cells.clear()
+        if self.adapter is not None:
+            self.adapter.exhaust_offset = self.adapter.intake_offset = 0.0
+            self.adapter.implausible = False
+        if self.diag is not None:
+            self.diag.clear()
+        self.warmup = WarmUp(self.cfg.guard)
+        self.steady.reset()
+        self.last = None
+        self.resets += 1
+        return before
+
     def restart_after_gap(self) -> None:
         """After a bus outage: the model restarts from its steady state, steadiness and warm-up
         start again, and no error from before the gap is used (the iteration alignment is lost)."""
@@ -227,6 +263,8 @@ class Learner:
         pred = self.pred.clean_output if (self.pred is not None and self.model_valid) else None
         if pred is not None and fe_meas is not None and not (freeze & Freeze.STALE):
             error = fe_meas - pred
+        if self.model_rejected:
+            freeze |= Freeze.MODEL_REJECTS  # every signal may be fresh: the model refused their values
         if error is None:
             freeze |= Freeze.STALE if not freeze else 0
 
@@ -254,7 +292,8 @@ class Learner:
         if skip:
             recorded = None
         theta = eilc.step(recorded, learn=learn)
-        if learn and self.diag is not None and self.diag.update(theta, eilc.mean_theta()):
+        if learn and self.diag is not None and not self.diag.active and self.diag.update(theta, eilc.mean_theta(),
+                                                                                         self.cell):
             log.error("diagnostic: implausible correction, learning frozen",
                       extra={"reason": self.diag.reason, "cell": self.cell})
 
@@ -288,7 +327,26 @@ class Learner:
             f_e = self.model.step(*args, f_i, m_f)
             self.pred.update(f_e)  # type: ignore[union-attr]
             self.model_valid = True
+            self.model_rejected = False
         except ModelInputError as exc:
             self.model_valid = False
+            self.model_rejected = True
             self.model_rejections += 1
             self.last_model_error = str(exc)
+            if exc.quantity != self._rejected_quantity or self.model_rejections % 1000 == 1:
+                # a mapping mistake (gauge boost pressure without relative = true, a wrong unit) shows here
+                log.warning("O2 model rejects the cycle's inputs; learning frozen (model_rejects)",
+                            extra={"quantity": exc.quantity, "value": _loggable(exc.value), "reason": exc.reason,
+                                   "rejections": self.model_rejections, "inputs": {
+                                       k: _loggable(v[k]) for k in MODEL_INPUTS if k in v}})
+            self._rejected_quantity = exc.quantity
+
+
+def _loggable(v: Any) -> Any:
+    """A rejected value for the log: floats to 6 significant digits, anything else as is."""
+    if isinstance(v, float):
+        return float(f"{v:.6g}")
+    try:
+        return float(f"{float(v):.6g}")  # numpy scalars
+    except (TypeError, ValueError):
+        return str(v)
