@@ -47,7 +47,7 @@ def open_bus(bus: BusSection, can_filters: CanFilters | None = None) -> can.BusA
 
     :raises BusError: the interface or channel cannot be opened.
     """
-    kwargs: dict = {"interface": bus.interface, "channel": bus.channel}
+    kwargs: dict = {**bus.options, "interface": bus.interface, "channel": bus.channel}
     if can_filters:
         kwargs["can_filters"] = can_filters
     if bus.interface not in ("socketcan", "virtual") and bus.bitrate:

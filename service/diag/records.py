@@ -104,6 +104,7 @@ COLUMNS: tuple[Column, ...] = (
     _c("rail_pressure_mpa", "MPa", "float", ".4f", "rail pressure"),
     _c("lambda_state", "", "int", "", "lambda module state code (input lambda_state)"),
     _c("learn_enable", "", "int", "", "the ECU's learning enable (input learn_enable)"),
+    _c("reset_learning", "", "int", "", "the bench's learning reset request, acts on 0 -> 1 (input reset_learning)"),
     _c("theta_applied", "", "float", ".6f", "theta the ECU reports applied (input theta_applied)"),
     _c("theta_applied_ref", "", "int", "", "cycle reference of the applied theta (input theta_applied_ref)"),
     _c("theta_source", "", "int", "", "where the ECU's theta came from: 0 default, 1 railcal, 2 fallback "
@@ -133,6 +134,7 @@ INPUT_COLUMNS: dict[str, tuple[str, float, float]] = {
     "cycle_counter": ("counter", 1.0, 0.0),
     "lambda_state": ("lambda_state", 1.0, 0.0),
     "learn_enable": ("learn_enable", 1.0, 0.0),
+    "reset_learning": ("reset_learning", 1.0, 0.0),
     "theta_applied": ("theta_applied", 1.0, 0.0),
     "theta_applied_ref": ("theta_applied_ref", 1.0, 0.0),
     "theta_source": ("theta_source", 1.0, 0.0),

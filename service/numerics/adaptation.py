@@ -191,12 +191,21 @@ class DiagnosticArrays:
         self._n = np.zeros(runs, dtype=np.int64)
         self._pos = np.zeros(runs, dtype=np.int64)
         self._idx = np.arange(runs)
+        self._cell: int | None = None
 
     def update(self, theta: NDArray[np.float64], theta_mean: NDArray[np.float64],
-               learn: NDArray[np.bool_]) -> NDArray[np.bool_]:
+               learn: NDArray[np.bool_], cell: int | None = None) -> NDArray[np.bool_]:
         """One cycle: per run the theta applied, the learned mean, and whether it learned (only
         learning runs are judged, as :meth:`CorrectionDiagnostic.update` is called only then).
-        Returns :attr:`active`."""
+        Returns :attr:`active`.
+
+        :param cell: the cell of every run this cycle (the same for all); a change restarts the
+            trend, as in the scalar diagnostic (a run not learning meanwhile pushes nothing, so
+            restarting now or at its next learning cycle is the same)."""
+        if cell != self._cell:
+            self._n[:] = 0
+            self._pos[:] = 0
+            self._cell = cell
         d = self.diag
         lo, hi = d.bounds
         b_lo, b_hi = d.band

@@ -30,7 +30,7 @@ import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
 
 from railcal.daemon.guard import WarmUp
-from railcal.numerics.adaptation import CorrectionDiagnostic, OverrunAdapter
+from railcal.numerics.adaptation import CorrectionDiagnostic, DiagnosticArrays, OverrunAdapter
 from railcal.numerics.criterion import CriterionResult, SensorDynamics, admissible_ranges, evaluate
 from railcal.numerics.eilc import Eilc
 from railcal.errors import ModelInputError
@@ -330,7 +330,7 @@ def simulate_full(scn: Scenario, cycles: int | None = None, gains: tuple[float, 
             learn = update_warmup(not frozen)  # (2)
             record = k > 1 and (learn or record_initial or warmup.has_learned)
             theta = eilc.step(e if record else None, learn=learn)
-            if learn and diag is not None and diag.update(theta, eilc.mean_theta()) and diag_cycle < 0:
+            if learn and diag is not None and diag.update(theta, eilc.mean_theta(), cell) and diag_cycle < 0:
                 diag_cycle, diag_reason = k, diagnostic_reason(diag)
         et = mf / (theta * model_k * math.sqrt(dps[k])) if mf > 0.0 else 0.0  # (3) eq 32 inverted
         delivered = flow[k] * et
@@ -500,7 +500,7 @@ def simulate_seeds(scn: Scenario, seeds: list[int], cycles: int | None = None,
         ad_exh, ad_int, ad_impl = np.zeros(r), np.zeros(r), np.zeros(r, dtype=bool)
     diag = (CorrectionDiagnostic(cal.diagnostic_limit, cal.diagnostic_debounce_cycles, (cal.theta_min, cal.theta_max))
             if cal.diagnostic else None)
-    dg_active, dg_count = np.zeros(r, dtype=bool), np.zeros(r, dtype=np.int64)
+    dg = DiagnosticArrays(diag, r) if diag is not None else None
     record_initial = cal.initial_errors == "recorded"
 
     out_theta, out_actual, out_pred, out_meas, out_err, out_learn = (np.empty((r, n)) for _ in range(6))
@@ -544,13 +544,12 @@ def simulate_seeds(scn: Scenario, seeds: list[int], cycles: int | None = None,
                         took = ok
                     ad_run, ad_n = 0, 0
                     ad_sum_e, ad_sum_i = np.zeros(r), np.zeros(r)
-                if diag is not None:
-                    dg_active &= ~took
-                    dg_count[took] = 0
+                if dg is not None:
+                    dg.clear(took)
                 frozen |= ~took & ad_impl
                 fe_meas = meas_out - ad_exh
                 f_i_meas = f_i_meas - ad_int
-            frozen |= dg_active | (fe_meas < fe_min)
+            frozen |= (dg.active if dg is not None else False) | (fe_meas < fe_min)
             if k == 1:
                 e = nan_r
                 frozen[:] = True
@@ -589,12 +588,8 @@ def simulate_seeds(scn: Scenario, seeds: list[int], cycles: int | None = None,
             st["pos"] = p + 1 if p + 1 < big_n else 0
             st["last"] = d
             theta = 1.0 + d
-            if diag is not None:  # CorrectionDiagnostic.update where the seed learned
-                mean = 1.0 + dth.mean(axis=1)
-                bad = (np.abs(mean - 1.0) > diag.limit) | (theta <= diag.bounds[0] + 1e-9) | (
-                    theta >= diag.bounds[1] - 1e-9)
-                dg_count = np.where(learn, np.where(bad, dg_count + 1, 0), dg_count)
-                dg_active |= learn & bad & (dg_count >= diag.debounce_cycles)
+            if dg is not None:  # CorrectionDiagnostic.update where the seed learned
+                dg.update(theta, 1.0 + dth.mean(axis=1), learn, int(cells_l[k]))
         # (3) ET from the model injector (eq 32 inverted), fuel from the real one
         et = mf / (theta * model_k * math.sqrt(dps[k])) if mf > 0.0 else np.zeros(r)
         delivered = flow[k] * et
@@ -660,8 +655,7 @@ def simulate_seeds(scn: Scenario, seeds: list[int], cycles: int | None = None,
 def diagnostic_reason(diag: CorrectionDiagnostic) -> str:
     """Why a latched diagnostic froze learning, taken when it latches (a later clear empties
     ``diag.reason``); never empty."""
-    return diag.reason or (f"implausible correction (|theta mean - 1| > {diag.limit:g} or theta at its bounds "
-                           f"{diag.bounds[0]:g}..{diag.bounds[1]:g}) for {diag.debounce_cycles} cycles")
+    return diag.reason or diag.describe()
 
 
 def expected_theta(scn: Scenario, point: int = 0, cycles: int = 1000) -> float:

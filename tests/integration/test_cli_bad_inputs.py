@@ -125,6 +125,8 @@ def cases() -> list[tuple[str, list[str], int]]:
         "install-service": [["--root", str(BAD / "empty.toml")], ["--bitrate", "1"]],
         "check-config": [[str(BENCH_TOML), "--json-file", "out/none/x.json"]],
         "dump-dbc": [["--json-file", "out"]],
+        "reset-learning": [[], ["--state-dir", str(BENCH_TOML)], ["--state-dir", "out", "--timeout", "0"],
+                           ["--config", str(BAD / "empty.toml")]],
     }
     for cmd, variants in options.items():
         for argv in variants:

@@ -101,6 +101,7 @@ def _cases(files, tmp: Path) -> list[tuple[str, list[str], int]]:
                     "--state-dir", str(tmp)], 1),
         ("monitor", ["monitor", "-c", str(BENCH_TOML), "--interface", "virtual", "--channel", chan(),
                      "--duration", "0.2"], 1),
+        ("reset-learning", ["reset-learning", "--state-dir", str(tmp / "no-state")], 1),
         ("record", ["record", "-c", str(BENCH_TOML), "--interface", "virtual", "--channel", chan(), "--duration", "0.2",
                     "--csv", str(tmp / "rec.csv"), "--log", str(tmp / "rec.blf")], 1),
     ]

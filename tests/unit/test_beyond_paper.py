@@ -179,6 +179,6 @@ def test_readme_beyond_the_paper_figures(case1_auto_noisy):
     assert round(overrun["sensor_offsets"]["intake_o2"], 4) == -0.0200
     assert round(overrun["fuel_error_pct_after"], 3) == 0.002
     diag = simulate_full(load_scenario("paper-case2").updated(learning={"diagnostic": True}))
-    assert diag.diagnostic_cycle == 213 and round(float(diag.trace.theta.min()), 3) == 0.817
+    assert diag.diagnostic_cycle == 225 and round(float(diag.trace.theta.min()), 3) == 0.807
     cells = simulate_full(load_scenario("transient-cells")).theta_by_cell
     assert [round(cells[c], 3) for c in (0, 1, 2)] == [1.070, 1.055, 1.026]

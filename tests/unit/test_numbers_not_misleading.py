@@ -105,7 +105,7 @@ def test_case2_overrun_diagnostic_names_its_reason():
     scn = load_scenario("case2-overrun")
     _, s = summarise(scn, ensemble=0)
     assert s["diagnostic_cycle"] >= 0
-    assert "learned injector correction" in s["diagnostic_reason"]
+    assert "learned theta" in s["diagnostic_reason"] and "plausible band" in s["diagnostic_reason"]
     assert s["diagnostic_cleared_cycle"] > s["diagnostic_cycle"]
     res = runner.invoke(app, ["simulate", "-s", "case2-overrun", "--ensemble", "0"])
     assert res.exit_code == 0, res.output
