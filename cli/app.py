@@ -7,46 +7,48 @@ exit 0 / 1 (negative result) / 2 (bad input) / 3 (internal error), never a trace
 
 from __future__ import annotations
 
-from typing import Annotated
+import importlib
+import sys
+from collections.abc import Callable, Iterable
+from typing import Annotated, Any
 
 import typer
 
-from railcal.cli import (check_config, criterion, demo, dump_dbc, ecu_sim, identify_sensor, install_service, monitor,
-                         plot, record, replay, reset_learning, run, simulate, status, tune)
 from railcal.cli.common import EXIT_INTERNAL, boundary, describe_error, set_debug
 
-app = typer.Typer(
-    name="railcal",
-    help="On-line injector calibration from the exhaust O2 fraction (Yan & Wang 2011, EILC) over CAN.",
-    no_args_is_help=True,
-    add_completion=False,
-    pretty_exceptions_enable=False,
-)
-
-COMMANDS = {
-    "simulate": simulate.command,
-    "criterion": criterion.command,
-    "tune": tune.command,
-    "identify-sensor": identify_sensor.command,
-    "demo": demo.command,
-    "run": run.command,
-    "ecu-sim": ecu_sim.command,
-    "check-config": check_config.command,
-    "install-service": install_service.command,
-    "dump-dbc": dump_dbc.command,
-    "replay": replay.command,
-    "record": record.command,
-    "monitor": monitor.command,
-    "status": status.command,
-    "plot": plot.command,
-    "reset-learning": reset_learning.command,
+COMMANDS: dict[str, str] = {
+    "simulate": "simulate", "criterion": "criterion", "tune": "tune", "identify-sensor": "identify_sensor",
+    "demo": "demo", "run": "run", "ecu-sim": "ecu_sim", "check-config": "check_config",
+    "install-service": "install_service", "dump-dbc": "dump_dbc", "replay": "replay", "record": "record",
+    "monitor": "monitor", "status": "status", "plot": "plot", "reset-learning": "reset_learning",
 }
+"""command name -> its module in railcal.cli (imported only when the command is registered: a
+command's start-up pays for its own imports, not every command's, e.g. simulate needs no python-can)"""
 
-for _name, _func in COMMANDS.items():
-    app.command(_name)(boundary(_func))
+
+def command_function(name: str) -> Callable[..., Any]:
+    """The typer function of command ``name``."""
+    return importlib.import_module(f"railcal.cli.{COMMANDS[name]}").command  # type: ignore[no-any-return]
 
 
-@app.callback()
+def build_app(names: Iterable[str] | None = None) -> typer.Typer:
+    """The railcal Typer app with the commands ``names`` (all if None), each behind the boundary."""
+    a = typer.Typer(name="railcal",
+                    help="On-line injector calibration from the exhaust O2 fraction (Yan & Wang 2011, EILC) over CAN.",
+                    no_args_is_help=True, add_completion=False, pretty_exceptions_enable=False)
+    for name in COMMANDS if names is None else names:
+        a.command(name)(boundary(command_function(name)))
+    a.callback()(_root)
+    return a
+
+
+def __getattr__(name: str) -> Any:
+    if name == "app":  # the full app (tests, python -m railcal.cli.app), built on first use
+        built = globals()["app"] = build_app()
+        return built
+    raise AttributeError(name)
+
+
 def _root(debug: Annotated[bool, typer.Option("--debug", help="print the traceback of an internal error")] = False) -> None:
     """On-line injector calibration from the exhaust O2 fraction (Yan & Wang 2011, EILC) over CAN.
 
@@ -57,9 +59,12 @@ def _root(debug: Annotated[bool, typer.Option("--debug", help="print the traceba
 
 def main() -> None:  # console-script entry point
     try:
-        app()
+        cli = globals().get("app")  # the full app if a caller built it already
+        if cli is None:  # only the command asked for (the first argument that is not an option)
+            cmd = next((a for a in sys.argv[1:] if not a.startswith("-")), None)
+            cli = build_app([cmd] if cmd in COMMANDS else None)
+        cli()
     except Exception as exc:  # noqa: BLE001 - outside any command (typer itself): still one line
-        import sys
         import traceback
 
         from railcal.cli import common

@@ -7,7 +7,6 @@ from __future__ import annotations
 
 from collections import deque
 
-from railcal.codec.status import Freeze  # noqa: F401 - re-exported: the one status table
 from railcal.config import GuardSection
 
 

@@ -19,7 +19,8 @@ from typing import Any
 
 from railcal.config import DaemonConfig
 from railcal.daemon.assembler import CycleSample
-from railcal.daemon.guard import Freeze, SteadyDetector, WarmUp
+from railcal.codec.status import Freeze
+from railcal.daemon.guard import SteadyDetector, WarmUp
 from railcal.errors import ModelInputError
 from railcal.numerics.adaptation import CorrectionDiagnostic, OverrunAdapter
 from railcal.numerics.cells import cell_index

@@ -9,7 +9,7 @@ import logging
 from conftest import daemon_config
 from test_stale_freeze import Bench
 
-from railcal.daemon.guard import Freeze
+from railcal.codec.status import Freeze
 
 
 class GaugeBench(Bench):

@@ -12,7 +12,7 @@ from conftest import FrameFactory, daemon_config
 
 from railcal.codec.inputs import InputCodec
 from railcal.daemon.assembler import CycleAssembler
-from railcal.daemon.guard import Freeze
+from railcal.codec.status import Freeze
 from railcal.daemon.learner import CycleResult, Learner
 
 CYCLE_S = 0.1  # 1200 rpm
