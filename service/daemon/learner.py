@@ -17,9 +17,9 @@ import threading
 from dataclasses import dataclass, replace
 from typing import Any
 
+from railcal.codec.status import Freeze
 from railcal.config import DaemonConfig
 from railcal.daemon.assembler import CycleSample
-from railcal.codec.status import Freeze
 from railcal.daemon.guard import SteadyDetector, WarmUp
 from railcal.errors import ModelInputError
 from railcal.numerics.adaptation import CorrectionDiagnostic, OverrunAdapter
@@ -28,7 +28,8 @@ from railcal.numerics.criterion import SensorDynamics
 from railcal.numerics.eilc import Eilc
 from railcal.numerics.o2model import O2Model, coefficients, gas_masses, lambda_to_o2
 from railcal.numerics.plant import SensorModel
-from railcal.numerics.tuning import design_gains
+from railcal.numerics.timebase import cycle_time_s, lag_pole
+from railcal.numerics.tuning import design_for_fuel
 
 log = logging.getLogger("railcal.learner")
 
@@ -133,17 +134,18 @@ class Learner:
         if any(k not in v for k in needed) or v["fuel_desired"] <= 0:
             return
         lc, m = self.cfg.learning, self.cfg.model
-        theta = self.eilc(cell).mean_theta()
 
         def work() -> None:
             try:
                 c = coefficients(gas_masses(self.geom, v["intake_pressure"], v["intake_temp"], v["exhaust_pressure"],
                                             v["exhaust_temp"], v["engine_speed"], self.eta_v),
                                  v["fuel_desired"], lc.closure, self.geom.exhaust_events_per_step)
-                pole = math.exp(-(120.0 / v["engine_speed"]) / m.sensor_lag_s) if m.sensor_lag_s > 0 else 0.0
+                pole = lag_pole(m.sensor_lag_s, cycle_time_s(v["engine_speed"]))
                 sensor = SensorDynamics(m.sensor_delay_cycles, pole) if (m.sensor_delay_cycles or pole) else None
-                d = design_gains(c, v["fuel_desired"] / theta, lc.cycles_per_iteration, self.settings.lead,
-                                 lc.o2_noise_sigma, lc.fuel_noise_budget_mg * 1e-6, sensor)
+                # the one gain rule (railcal.numerics.tuning.design_gamma): the same gains as tune and
+                # the offline gains = "auto" for the same operating point
+                d = design_for_fuel(c, v["fuel_desired"], lc.cycles_per_iteration, self.settings.lead,
+                                    lc.o2_noise_sigma, lc.fuel_noise_budget_mg * 1e-6, sensor)
                 self._designed[cell] = (d.learning_gain, d.compensation_gain)
                 log.info("auto gains", extra={"cell": cell, "L": d.learning_gain, "K": d.compensation_gain,
                                               "max_rho": round(d.max_rho, 4), "cycles_to_1pct": d.cycles_to_1pct,
@@ -323,7 +325,7 @@ class Learner:
                 if not (0.0 <= self.model.f_e <= 1.0 and math.isfinite(self.model.f_c)):
                     raise ModelInputError("F_e", self.model.f_e, "fixed point outside [0, 1]")
                 m = self.cfg.model
-                pole = math.exp(-(120.0 / args[4]) / m.sensor_lag_s) if m.sensor_lag_s > 0 else 0.0
+                pole = lag_pole(m.sensor_lag_s, cycle_time_s(args[4]))
                 self.pred = SensorModel(self.model.f_e, m.sensor_delay_cycles, pole)
             f_e = self.model.step(*args, f_i, m_f)
             self.pred.update(f_e)  # type: ignore[union-attr]
