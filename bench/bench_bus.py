@@ -4,7 +4,11 @@ compute, and candump as a peer. Prints a table, writes JSON.
 
     python bench/bench_bus.py                                   # host: python-can virtual bus
     python bench/bench_bus.py --interface socketcan --channel vcan0   # inside the vcan VM (bench/run-vm)
-    options: --json FILE  --quick (short smoke run)  --duration S  --only capacity,loss,compute,verify
+    python bench/bench_bus.py --repeat 3 --baseline DIR --json out/bench/bench.json
+                                   # three runs each of this tree and of a baseline copy (a ``railcal``
+                                   # package in DIR), interleaved; medians and spread (bench/median.py)
+    options: --json FILE  --quick (short smoke run)  --duration S
+             --only verify,compute,capacity,anchor,loss,stall
 
 What is measured (the daemon is the real ``railcal.daemon.service.Daemon``, in a worker process):
 
@@ -26,8 +30,16 @@ What is measured (the daemon is the real ``railcal.daemon.service.Daemon``, in a
 5. peer (socketcan): ``candump`` with the daemon's kernel filters, in the same boot: CPU per relevant
    frame (/proc/<pid>/stat utime+stime, both processes, same window) during the loss run, and
    frames/s when draining the same backlog; ratios railcal / candump.
+   anchor (virtual): a naive python-can + cantools loop (``naive_worker``) drains the same backlogs;
+   its CPU per relevant frame and per cycle beside the daemon's.
 6. verify: the generated decoders of InputCodec against the reference path (cantools
    ``Message.decode``, ``E2EChecker``, ``E2EStateMachine``) on every test frame, faults included.
+7. stall: the full-rate stream with the daemon stopped for ``--stall-s`` (socketcan: SIGSTOP/SIGCONT
+   of its process; virtual: its bus ``recv`` held): catch-up time (release -> the first RC_Theta for
+   the cycle the ECU closed last) and frames lost (sent - received, kernel drops, E2E gaps).
+
+Latency (3) also gives the share of cycles answered within 2 ms and 10 ms: half an engine cycle at
+6000 rpm (emulation discounted) and at 1200 rpm, the windows before the ECU latches the quantity.
 """
 
 from __future__ import annotations
@@ -58,8 +70,9 @@ RELEVANT_IDS = (0x0C0, 0x0C1, 0x0C2, 0x0C4, 0x0D0, 0x0E0)  # what the bench conf
 ECU_ENGINE, RC_THETA = 0x0C0, 0x3A0
 RESERVED_IDS = set(range(0x0C0, 0x0C5)) | {0x0D0, 0x0E0, 0x3A0, 0x3A1}
 SO_RCVBUFFORCE = 33
-TARGETS = {"host_frames_per_s": 40_000, "host_latency_p99_ms": 1.0, "vm_latency_p99_ms": 10.0,
-           "vm_cpu_ratio": 5.0, "lost": 0}
+TARGETS = {"host_frames_per_s": 40_000, "host_latency_p99_ms": 1.0, "vm_latency_p99_ms": 5.0,
+           "vm_cpu_ratio": 3.0, "lost": 0, "latency_cycles": 5000, "catch_up_s": 1.0}
+LATCH_WINDOWS_MS = (2.0, 10.0)  # half an engine cycle at 6000 rpm (emulation discounted) and at 1200 rpm
 CLK_TCK = os.sysconf("SC_CLK_TCK")
 
 
@@ -215,12 +228,20 @@ class Stream:
 
     def __init__(self, name: str, frames: list[Frame] | None, log: Path | None, counts: dict) -> None:
         self.name, self.frames, self.log = name, frames, log
-        self.n, self.relevant, self.engine = counts["n"], counts["relevant"], counts["engine"]
+        self.n, self.engine, self.by_id = counts["n"], counts["engine"], counts["by_id"]
+        self.relevant = self.count(RELEVANT_IDS)
+
+    def count(self, ids) -> int:  # noqa: ANN001 - a collection of 11-bit IDs
+        """Frames of these 11-bit IDs in the stream."""
+        return sum(self.by_id.get(str(a), 0) for a in ids)
 
 
 def _counts(frames: list[Frame]) -> dict:
-    return {"n": len(frames), "relevant": sum(1 for f in frames if not f[2] and f[1] in RELEVANT_IDS),
-            "engine": sum(1 for f in frames if not f[2] and f[1] == ECU_ENGINE)}
+    by_id: dict[str, int] = {}
+    for f in frames:
+        if not f[2] and (f[1] in RESERVED_IDS):
+            by_id[str(f[1])] = by_id.get(str(f[1]), 0) + 1
+    return {"n": len(frames), "engine": by_id.get(str(ECU_ENGINE), 0), "by_id": by_id}
 
 
 def make_stream(name: str, build, params: dict, socketcan: bool, channel: str, cache: Path) -> Stream:  # noqa: ANN001
@@ -229,7 +250,8 @@ def make_stream(name: str, build, params: dict, socketcan: bool, channel: str, c
     if not socketcan:
         frames = build()
         return Stream(name, frames, None, _counts(frames))
-    key = hashlib.sha256(json.dumps([_source_key(), name, channel, params], sort_keys=True).encode()).hexdigest()[:12]
+    key = hashlib.sha256(json.dumps([_source_key(), name, channel, params, "by_id"],
+                                    sort_keys=True).encode()).hexdigest()[:12]
     log, meta = cache / f"{name}-{key}.log", cache / f"{name}-{key}.json"
     if log.exists() and meta.exists():
         return Stream(name, None, log, json.loads(meta.read_text()))
@@ -280,6 +302,14 @@ def bench_config(interface: str, channel: str, state_dir: Path, kernel_filters: 
     cfg.bus = cfg.bus.model_copy(update={"kernel_filters": kernel_filters})
     cfg.log = cfg.log.model_copy(update={"level": "warning", "cycle_every": 0})
     return cfg
+
+
+def subscribed_ids(cfg) -> frozenset[int]:  # noqa: ANN001 - DaemonConfig
+    """The 11-bit IDs the daemon subscribes to (its kernel filters): the live streams' relevant frames."""
+    from railcal.codec.inputs import InputCodec
+
+    return frozenset(f["can_id"] for f in InputCodec(cfg).kernel_filters()
+                     if not f.get("extended") and f["can_mask"] == 0x7FF)
 
 
 def candump_filters(cfg) -> list[str]:
@@ -338,137 +368,228 @@ def tool(name: str) -> str:
 # ------------------------------------------------------------------------------------------------
 # worker: one Daemon in its own process
 # ------------------------------------------------------------------------------------------------
-def worker(spec_path: str) -> int:
-    spec = json.loads(Path(spec_path).read_text())
-    if spec.get("pin") is not None:  # every thread started from here on inherits it
-        os.sched_setaffinity(0, {int(spec["pin"])})
-    import can
+class Probe:
+    """What a worker measures around the daemon: clocks (wall, CPU of the daemon's threads, frame and
+    cycle counters) at two marks ("a", "b": the engine cycles ``first`` and ``last``, or the
+    orchestrator's commands), and the daemon threads' CPU every 500 engine cycles."""
 
-    from railcal.daemon.service import Daemon
+    def __init__(self, first: int | None, last: int | None) -> None:
+        self.first, self.last = first, last
+        self.marks: dict[str, dict] = {}
+        self.trend: list[tuple[int, float, float]] = []  # (cycle counter, wall, daemon threads' CPU)
+        self.done = threading.Event()
+        self.daemon = None
+        self.loop_ident: int | None = None
 
-    cfg = bench_config(spec["interface"], spec["channel"], Path(spec["state_dir"]), spec["kernel_filters"])
-    if spec.get("receive_buffer_bytes") is not None:
-        cfg.bus = cfg.bus.model_copy(update={"receive_buffer_bytes": spec["receive_buffer_bytes"]})
-    done = threading.Event()
-    marks: dict[str, dict] = {}
-    holder: dict = {}
+    def _threads_cpu(self) -> tuple[float, float]:
+        rx = self.daemon.edge._thread  # type: ignore[union-attr]
+        return thread_cpu(self.loop_ident), thread_cpu(rx.ident if rx is not None else None)
 
-    def clocks() -> dict:
-        d = holder["daemon"]
-        rx = d.edge._thread.ident if d.edge._thread is not None else None
-        return {"wall": time.perf_counter(), "loop_cpu": thread_cpu(holder["loop_ident"]), "rx_cpu": thread_cpu(rx),
-                "process_cpu": time.process_time(), "proc_stat_cpu": proc_cpu(), "rx": d.edge.stats.rx,
-                "unknown": d.codec.unknown_frames, "cycles": d.stats.cycles}
+    def mark(self, name: str) -> None:
+        d = self.daemon
+        loop, rx = self._threads_cpu()
+        self.marks[name] = {"wall": time.perf_counter(), "loop_cpu": loop, "rx_cpu": rx,
+                            "process_cpu": time.process_time(), "proc_stat_cpu": proc_cpu(),
+                            "rx": d.edge.stats.rx, "unknown": d.codec.unknown_frames, "cycles": d.stats.cycles}
 
-    first, last = spec.get("mark_first"), spec.get("mark_last")
-
-    trend: list[tuple[int, float, float]] = []  # (cycles, wall, daemon threads' CPU) every 500 cycles
-
-    def on_cycle(res, sample) -> None:  # noqa: ANN001
+    def on_cycle(self, res, sample) -> None:  # noqa: ANN001 - the Daemon's on_cycle hook
         c = sample.counter
         if c is not None and c % 500 == 0:
-            d = holder["daemon"]
-            rx = d.edge._thread.ident if d.edge._thread is not None else None
-            trend.append((c, time.perf_counter(), thread_cpu(holder["loop_ident"]) + thread_cpu(rx)))
-        if c == first and "a" not in marks:
-            marks["a"] = clocks()
-        elif c == last and "b" not in marks:
-            marks["b"] = clocks()
-            done.set()
+            self.trend.append((c, time.perf_counter(), sum(self._threads_cpu())))
+        if c == self.first and "a" not in self.marks:
+            self.mark("a")
+        elif c == self.last and "b" not in self.marks:
+            self.mark("b")
+            self.done.set()
 
-    factory = None
-    if spec["mode"] == "capacity" and spec["interface"] == "virtual":
-        with open(spec["backlog"], "rb") as f:
-            backlog: list[Frame] = pickle.load(f)
+    def trend_figures(self) -> list[dict]:
+        return [{"cycle": c1, "cpu_load_pct": round((u1 - u0) / (w1 - w0) * 100, 1),
+                 "cpu_ms_per_cycle": round((u1 - u0) / (c1 - c0) * 1e3, 3)}
+                for (c0, w0, u0), (c1, w1, u1) in zip(self.trend, self.trend[1:]) if c1 > c0 and w1 > w0]
 
-        def factory(**kwargs):  # noqa: ANN003 - can.Bus arguments
-            bus = can.Bus(**kwargs)
+
+def _load_frames(path: str) -> list[Frame]:
+    with open(path, "rb") as f:
+        return pickle.load(f)
+
+
+def _virtual_bus_factory(spec: dict) -> tuple:
+    """The daemon's bus on the virtual interface, when a mode needs more than ``can.Bus``: the capacity
+    backlog put into its receive queue before the reader starts, and for the stall the gate of its
+    ``recv`` (cleared: the daemon reads nothing, frames pile up in the queue as in a stopped
+    process's socket). Returns (factory or None, gate or None)."""
+    import can
+
+    backlog = _load_frames(spec["backlog"]) if spec["mode"] == "capacity" else None
+    gate = threading.Event() if spec.get("stall") else None
+    if backlog is None and gate is None:
+        return None, None
+    if gate is not None:
+        gate.set()
+
+    def factory(**kwargs):  # noqa: ANN003 - can.Bus arguments
+        bus = can.Bus(**kwargs)
+        if backlog is not None:
             t0 = time.time()
-            for t, a, e, d in backlog:  # straight into the receive queue: the reader starts afterwards
+            for t, a, e, d in backlog:
                 bus.queue.put(can.Message(timestamp=t0 + t, arbitration_id=a, is_extended_id=e, data=d,
                                           channel=kwargs["channel"], check=False))
-            return bus
+        if gate is not None:
+            recv = bus.recv
 
-    stream = None
-    if spec["mode"] == "live" and spec["interface"] == "virtual":
-        with open(spec["stream"], "rb") as f:
-            stream = [(t, can.Message(arbitration_id=a, is_extended_id=e, data=d, channel=spec["channel"], check=False))
-                      for t, a, e, d in pickle.load(f)]
-    # The benchmark's own frame lists must not make the daemon's garbage collections slow: freeze
-    # what exists now (imports, streams); the daemon's objects, created below, stay collectable.
-    gc.collect()
-    gc.freeze()
-    daemon = Daemon(cfg, bus_factory=factory, on_cycle=on_cycle)
-    holder["daemon"] = daemon
+            def gated_recv(timeout: float | None = None):  # noqa: ANN202
+                gate.wait()
+                return recv(timeout)
+            bus.recv = gated_recv
+        return bus
+    return factory, gate
 
-    prof_dir = spec.get("profile")
-    if prof_dir:  # diagnosis only: cProfile of both daemon threads
+
+def _start_daemon(daemon, probe: Probe, prof_dir: str | None, mode: str) -> threading.Thread:  # noqa: ANN001
+    """``daemon.run`` in its own thread (cProfile of both daemon threads with ``--profile DIR``)."""
+    if prof_dir:
         import cProfile
         reader = daemon.edge._reader
 
         def profiled_reader(out) -> None:  # noqa: ANN001
             pr = cProfile.Profile()
             pr.runcall(reader, out)
-            pr.dump_stats(f"{prof_dir}/{spec['mode']}-reader.prof")
-        daemon.edge._reader = profiled_reader  # type: ignore[method-assign]
+            pr.dump_stats(f"{prof_dir}/{mode}-reader.prof")
+        daemon.edge._reader = profiled_reader
 
     def run() -> None:
-        holder["loop_ident"] = threading.get_ident()
+        probe.loop_ident = threading.get_ident()
         if prof_dir:
             import cProfile
             pr = cProfile.Profile()
             pr.runcall(daemon.run)
-            pr.dump_stats(f"{prof_dir}/{spec['mode']}-loop.prof")
+            pr.dump_stats(f"{prof_dir}/{mode}-loop.prof")
         else:
             daemon.run()
 
     th = threading.Thread(target=run, name="railcal-daemon", daemon=True)
     th.start()
+    return th
+
+
+def _serve_commands(daemon, probe: Probe, spec: dict) -> None:  # noqa: ANN001
+    """Live run on socketcan: the orchestrator plays the frames; "start" / "drain" / "stop" on stdin."""
+    for line in sys.stdin:
+        cmd = line.strip()
+        if cmd == "start":
+            probe.mark("a")
+            print("STARTED", flush=True)
+        elif cmd == "drain":  # the player is done: wait until every frame is through
+            _drain(daemon, spec.get("expect_relevant"), 60.0)
+            probe.mark("b")
+            print("DRAINED", flush=True)
+        elif cmd == "stop":
+            return
+
+
+def worker(spec_path: str) -> int:
+    """One measurement in this process (``--worker SPEC``): the daemon drains a backlog (capacity),
+    or a live run (loss, latency, stall) plays against it; the result is pickled to ``spec["result"]``."""
+    spec = json.loads(Path(spec_path).read_text())
+    if spec.get("pin") is not None:  # every thread started from here on inherits it
+        os.sched_setaffinity(0, {int(spec["pin"])})
+    if spec["mode"] == "naive":
+        return naive_worker(spec)
+    from railcal.daemon.service import Daemon
+
+    cfg = bench_config(spec["interface"], spec["channel"], Path(spec["state_dir"]), spec["kernel_filters"])
+    if spec.get("receive_buffer_bytes") is not None:
+        cfg.bus = cfg.bus.model_copy(update={"receive_buffer_bytes": spec["receive_buffer_bytes"]})
+    virtual = spec["interface"] == "virtual"
+    factory, gate = _virtual_bus_factory(spec) if virtual else (None, None)
+    stream = _live_messages(spec) if virtual and spec["mode"] == "live" else None
+    # The benchmark's own frame lists must not make the daemon's garbage collections slow: freeze
+    # what exists now (imports, streams); the daemon's objects, created below, stay collectable.
+    gc.collect()
+    gc.freeze()
+    probe = Probe(spec.get("mark_first"), spec.get("mark_last"))
+    daemon = Daemon(cfg, bus_factory=factory, on_cycle=probe.on_cycle)
+    probe.daemon = daemon
+    th = _start_daemon(daemon, probe, spec.get("profile"), spec["mode"])
     if not daemon.edge.up.wait(60):
         print("FAILED bus did not open", flush=True)
         return 1
     sock = daemon.edge._sock
-    rcvbuf = None
-    if sock is not None:
-        if spec.get("rcvbuf_force"):
-            sock.setsockopt(socket.SOL_SOCKET, SO_RCVBUFFORCE, int(spec["rcvbuf_force"]))
-        rcvbuf = sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
-    result: dict = {"mode": spec["mode"], "rcvbuf_bytes": rcvbuf, "pid": os.getpid()}
+    if sock is not None and spec.get("rcvbuf_force"):
+        sock.setsockopt(socket.SOL_SOCKET, SO_RCVBUFFORCE, int(spec["rcvbuf_force"]))
+    result: dict = {"mode": spec["mode"], "pid": os.getpid(),
+                    "rcvbuf_bytes": sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF) if sock is not None else None}
+    print("READY", flush=True)
     if spec["mode"] == "capacity":
-        print("READY", flush=True)
-        ok = done.wait(spec.get("timeout_s", 600))
-        result["timeout"] = not ok
+        result["timeout"] = not probe.done.wait(spec.get("timeout_s", 600))
         # the last cycle's trailing frames (after its ECU_Engine) are still in the queue: let them
         # through before stopping, so that "relevant frames processed" is complete
         _drain(daemon, spec.get("expect_relevant"), 5.0)
-    elif spec["interface"] == "virtual":  # live, everything in this process
-        print("READY", flush=True)
-        result.update(_live_virtual(spec, stream, clocks, marks))
-    else:  # live on socketcan: the orchestrator plays the frames; "start" / "stop" on stdin
-        print("READY", flush=True)
-        for line in sys.stdin:
-            if line.strip() == "start":
-                marks["a"] = clocks()
-                print("STARTED", flush=True)
-            elif line.strip() == "drain":  # the player is done: wait until every frame is through
-                _drain(daemon, spec.get("expect_relevant"), 60.0)
-                marks["b"] = clocks()
-                print("DRAINED", flush=True)
-            elif line.strip() == "stop":
-                break
+    elif virtual:  # live, everything in this process
+        result.update(_live_virtual(spec, stream, probe, gate))
+    else:
+        _serve_commands(daemon, probe, spec)
     daemon.stop()
     th.join(30)
     c = daemon.codec
     result.update({
-        "marks": marks, "counters": daemon.counters(),
-        "trend": [{"cycle": c1, "cpu_load_pct": round((u1 - u0) / (w1 - w0) * 100, 1),
-                   "cpu_ms_per_cycle": round((u1 - u0) / (c1 - c0) * 1e3, 3)}
-                  for (c0, w0, u0), (c1, w1, u1) in zip(trend, trend[1:]) if c1 > c0 and w1 > w0],
-        **_e2e_figures(c),
-        "compiled": getattr(c, "compiled", []),
+        "marks": probe.marks, "counters": daemon.counters(), "trend": probe.trend_figures(),
+        **_e2e_figures(c), "compiled": getattr(c, "compiled", []),
         # frames of subscribed messages that reached the codec: decoded + refused as a whole
         "relevant_processed": _processed(daemon),
     })
+    with open(spec["result"], "wb") as f:
+        pickle.dump(result, f, protocol=pickle.HIGHEST_PROTOCOL)
+    print("DONE", flush=True)
+    return 0
+
+
+def naive_worker(spec: dict) -> int:
+    """The anchor: the loop a user would write with python-can and cantools alone, on the same bus and
+    the same backlog as the daemon's capacity run. ``can.Bus`` with the daemon's filters, ``recv``,
+    ``db.decode_message`` per frame into a dict of the latest values per message, and on each new
+    ECU_Engine.CycleCounter ``db.encode_message`` of RC_Theta (a constant theta, its alive counter,
+    CRC left 0: no E2E, no model) and ``send``. CPU of this thread between the same two cycle marks."""
+    import can
+    import cantools
+
+    db = cantools.database.load_file(str(ROOT / "dbc" / "railcal.dbc"))
+    filters = [{"can_id": a, "can_mask": 0x7FF, "extended": False} for a in (*RELEVANT_IDS, 0x0C3)]
+    backlog = _load_frames(spec["backlog"])
+    first, last = spec["mark_first"], spec["mark_last"]
+    marks: dict[str, dict] = {}
+
+    def mark(name: str, cycles: int) -> None:
+        marks[name] = {"wall": time.perf_counter(), "cpu": time.thread_time(), "cycles": cycles}
+
+    with can.Bus(interface="virtual", channel=spec["channel"], can_filters=filters) as bus:
+        t0 = time.time()
+        for t, a, e, d in backlog:
+            bus.queue.put(can.Message(timestamp=t0 + t, arbitration_id=a, is_extended_id=e, data=d,
+                                      channel=spec["channel"], check=False))
+        gc.collect()
+        gc.freeze()
+        print("READY", flush=True)
+        latest: dict[int, dict] = {}
+        cycle, cycles, tx = None, 0, 0
+        while "b" not in marks:
+            msg = bus.recv(1.0)
+            if msg is None:
+                break
+            values = db.decode_message(msg.arbitration_id, msg.data, decode_choices=False)
+            latest[msg.arbitration_id] = values
+            if msg.arbitration_id == ECU_ENGINE and values["CycleCounter"] != cycle:
+                cycle = values["CycleCounter"]
+                cycles += 1
+                data = db.encode_message(RC_THETA, {"CRC": 0, "Counter": tx % 15, "Theta": 1.0, "Cell": 0,
+                                                    "ThetaValid": 1, "CycleRef": cycle & 0xFF})
+                bus.send(can.Message(arbitration_id=RC_THETA, is_extended_id=False, data=data))
+                tx += 1
+                if cycle == first:
+                    mark("a", cycles)
+                elif cycle == last:
+                    mark("b", cycles)
+    result = {"mode": "naive", "marks": marks, "cycles": cycles, "theta_frames": tx}
     with open(spec["result"], "wb") as f:
         pickle.dump(result, f, protocol=pickle.HIGHEST_PROTOCOL)
     print("DONE", flush=True)
@@ -517,17 +638,29 @@ def _drain(daemon, want: int | None, limit_s: float) -> None:  # noqa: ANN001
     time.sleep(0.05)  # the cycle of the last frame
 
 
-def _live_virtual(spec: dict, msgs: list, clocks, marks: dict) -> dict:  # noqa: ANN001
+def _live_messages(spec: dict) -> list:
+    """The live stream as (time s, can.Message), built before the run (the sender only stamps and puts)."""
+    import can
+
+    return [(t, can.Message(arbitration_id=a, is_extended_id=e, data=d, channel=spec["channel"], check=False))
+            for t, a, e, d in _load_frames(spec["stream"])]
+
+
+def _live_virtual(spec: dict, msgs: list, probe: Probe, gate: threading.Event | None) -> dict:
     """Paced sender (1 ms gaps, like canplayer) and a spy bus, in this process with the daemon.
 
     The sender does what ``VirtualBus.send`` does (stamp the frame with ``time.time()``, put it into
     the other buses' receive queues) without its per-receiver deepcopy, and only into the daemon's
     queue: the spy bus sees the daemon's frames (stamped by ``VirtualBus.send``), the sender keeps the
-    stamps of the ECU_Engine frames it puts. Both are the virtual bus's "on the bus" times."""
+    stamps of the ECU_Engine frames it puts. Both are the virtual bus's "on the bus" times.
+    With ``spec["stall"]`` ({"at_s", "for_s"}) the daemon's receive ``gate`` is closed for ``for_s``
+    from ``at_s`` on while the sender goes on; the wall times of both edges are returned."""
     import can
     from can.interfaces import virtual
 
     seen: list[tuple[float, int, bytes]] = []
+    stall = spec.get("stall")
+    edges: dict[str, float] = {}
     with can.Bus(interface="virtual", channel=spec["channel"]) as spy:
         queues = [q for q in virtual.channels[spec["channel"]] if q is not spy.queue]
         if len(queues) != 1:
@@ -544,11 +677,21 @@ def _live_virtual(spec: dict, msgs: list, clocks, marks: dict) -> dict:  # noqa:
                 if m.arbitration_id == RC_THETA and not m.is_extended_id:
                     seen.append((m.timestamp, RC_THETA, bytes(m.data)))
 
-        marks["a"] = clocks()
+        def stall_edges(now: float) -> None:
+            if "stop" not in edges and now >= stall["at_s"]:
+                gate.clear()  # type: ignore[union-attr]
+                edges["stop"] = wall()
+            elif "stop" in edges and "release" not in edges and now >= stall["at_s"] + stall["for_s"]:
+                gate.set()  # type: ignore[union-attr]
+                edges["release"] = wall()
+
+        probe.mark("a")
         t0 = time.perf_counter()
         i, n = 0, len(msgs)
         while i < n:
             now = time.perf_counter() - t0
+            if stall:
+                stall_edges(now)
             while i < n and msgs[i][0] <= now:
                 m = msgs[i][1]
                 m.timestamp = ts = wall()
@@ -559,13 +702,15 @@ def _live_virtual(spec: dict, msgs: list, clocks, marks: dict) -> dict:  # noqa:
             drain()
             time.sleep(0.001)
         played = time.perf_counter() - t0
+        if gate is not None:
+            gate.set()
         end = time.monotonic() + 1.0
         while time.monotonic() < end:
             drain()
             time.sleep(0.005)
-        marks["b"] = clocks()
+        probe.mark("b")
     seen.sort(key=lambda x: x[0])
-    return {"played_s": played, "spy": seen}
+    return {"played_s": played, "spy": seen, "stall_edges": edges}
 
 
 # ------------------------------------------------------------------------------------------------
@@ -589,6 +734,7 @@ class Env:
         except OSError:
             self.cache = self.tmp / "cache"
         self.socketcan = a.interface == "socketcan"
+        self.subscribed = subscribed_ids(bench_config(a.interface, self.channel, self.tmp / "state-ids"))
         self.worker_logs: dict[str, Path] = {}
 
     def start_worker(self, name: str, spec: dict) -> tuple[subprocess.Popen, Path]:
@@ -747,7 +893,10 @@ def latency(seen: list[tuple[float, int, bytes]]) -> dict:
     return {"p50_ms_by_tenth": trend, "cycles": closes, "answered": len(lat), "unanswered": closes - len(lat),
             "p50_ms": pct(ms, 50), "p90_ms": pct(ms, 90), "p99_ms": pct(ms, 99), "p999_ms": pct(ms, 99.9),
             "max_ms": max(ms) if ms else float("nan"), "mean_ms": statistics.fmean(ms) if ms else float("nan"),
-            "over_1ms": sum(x > 1.0 for x in ms), "over_10ms": sum(x > 10.0 for x in ms)}
+            "over_1ms": sum(x > 1.0 for x in ms), "over_10ms": sum(x > 10.0 for x in ms),
+            # share of the closed cycles (unanswered ones count as late) answered inside each latch window
+            **{f"within_{w:g}ms": sum(x <= w for x in ms) / closes if closes else float("nan")
+               for w in LATCH_WINDOWS_MS}}
 
 
 def parse_candump(path: Path, ids: tuple[int, ...]) -> list[tuple[float, int, bytes]]:
@@ -766,70 +915,115 @@ def parse_candump(path: Path, ids: tuple[int, ...]) -> list[tuple[float, int, by
     return out
 
 
+class LiveRun:
+    """What a live run leaves: the worker's result, the spy's (time, id, data) of ECU_Engine and
+    RC_Theta, the play time, the candump peer's figures (socketcan) and the stall's wall-time edges."""
+
+    def __init__(self, r: dict, seen: list, played: float, peer: dict, edges: dict) -> None:
+        self.r, self.seen, self.played, self.peer, self.edges = r, seen, played, peer, edges
+
+
+def _live_spec(env: Env, stream: Stream, stall: dict | None) -> dict:
+    return {"mode": "live", "kernel_filters": True, "expect_relevant": stream.count(env.subscribed), "stall": stall}
+
+
+def _play_virtual(env: Env, name: str, stream: Stream, duration: float, stall: dict | None) -> LiveRun:
+    sp = env.tmp / f"{name}.pkl"
+    with open(sp, "wb") as f:
+        pickle.dump(stream.frames, f, protocol=pickle.HIGHEST_PROTOCOL)
+    p, res = env.start_worker(name, dict(_live_spec(env, stream, stall), stream=str(sp)))
+    r = env.finish_worker(p, res, timeout=duration * 3 + 120)
+    return LiveRun(r, r["spy"], r["played_s"], {}, r.get("stall_edges") or {})
+
+
+def _command(p: subprocess.Popen, cmd: str, answer: str) -> None:
+    p.stdin.write(cmd + "\n")  # type: ignore[union-attr]
+    p.stdin.flush()  # type: ignore[union-attr]
+    got = p.stdout.readline().strip()  # type: ignore[union-attr]
+    if got != answer:
+        raise RuntimeError(f"worker answered {got!r} to {cmd!r}")
+
+
+def _stop_for(pid: int, at_s: float, for_s: float, edges: dict) -> threading.Thread:
+    """SIGSTOP ``pid`` ``at_s`` from now, SIGCONT ``for_s`` later; the wall times in ``edges``."""
+    def run() -> None:
+        time.sleep(at_s)
+        os.kill(pid, signal.SIGSTOP)
+        edges["stop"] = time.time()
+        time.sleep(for_s)
+        os.kill(pid, signal.SIGCONT)
+        edges["release"] = time.time()
+    th = threading.Thread(target=run, name="stall", daemon=True)
+    th.start()
+    return th
+
+
+def _play_socketcan(env: Env, name: str, stream: Stream, filters: list[str] | None, stall: dict | None) -> LiveRun:
+    """canplayer plays the log; candump spies ECU_Engine and RC_Theta (kernel timestamps) and, with
+    ``filters``, runs as the peer with the daemon's filters; the daemon is SIGSTOPped for the stall."""
+    p, res = env.start_worker(name, _live_spec(env, stream, stall))
+    spy_log, peer_log = env.tmp / f"{name}-spy.log", env.tmp / f"{name}-peer.log"
+    spy_out, peer_out = open(spy_log, "wb"), open(peer_log, "wb")  # noqa: SIM115 - closed below
+    spy = subprocess.Popen([tool("candump"), "-L", f"{env.channel},{ECU_ENGINE:03X}:C00007FF,{RC_THETA:03X}:C00007FF"],
+                           stdout=spy_out, stderr=subprocess.DEVNULL)
+    dumps = [spy]
+    if filters is not None:
+        dumps.append(subprocess.Popen([tool("candump"), "-L", ",".join([env.channel] + filters)],
+                                      stdout=peer_out, stderr=subprocess.DEVNULL))
+    if not all(wait_blocked(q.pid) for q in dumps):
+        raise RuntimeError("candump did not start")
+    _command(p, "start", "STARTED")
+    cpu0 = [proc_cpu(q.pid) for q in (p, *dumps[1:])]
+    edges: dict[str, float] = {}
+    staller = _stop_for(p.pid, stall["at_s"], stall["for_s"], edges) if stall else None
+    t0 = time.perf_counter()
+    pl = subprocess.run([tool("canplayer"), "-I", str(stream.log)])
+    played = time.perf_counter() - t0
+    if staller is not None:
+        staller.join()
+    _command(p, "drain", "DRAINED")
+    drained = time.perf_counter() - t0 - played
+    cpu1 = [proc_cpu(q.pid) for q in (p, *dumps[1:])]
+    p.stdin.write("stop\n")  # type: ignore[union-attr]
+    p.stdin.flush()  # type: ignore[union-attr]
+    r = env.finish_worker(p, res)
+    for q in dumps:
+        q.send_signal(signal.SIGINT)
+        wait4(q, 10)
+    spy_out.close()
+    peer_out.close()
+    peer: dict = {}
+    if filters is not None:
+        peer_frames = sum(1 for _ in open(peer_log))
+        peer = {"frames": peer_frames, "cpu_s": cpu1[1] - cpu0[1],
+                "cpu_us_per_frame": (cpu1[1] - cpu0[1]) / max(peer_frames, 1) * 1e6,
+                "railcal_proc_cpu_s": cpu1[0] - cpu0[0], "canplayer_exit": pl.returncode, "drain_s": drained}
+    return LiveRun(r, parse_candump(spy_log, (ECU_ENGINE, RC_THETA)), played, peer, edges)
+
+
+def _delivery(env: Env, run: LiveRun, stream: Stream) -> dict:
+    """Frames of the subscribed messages sent / received / lost, and the daemon's own loss counters."""
+    c = run.r["counters"]
+    rx, sent = run.r["relevant_processed"], stream.count(env.subscribed)
+    return {"relevant_sent": sent, "relevant_received": rx, "relevant_lost": sent - rx,
+            "kernel_drops": c["kernel_drops"], "e2e_lost": run.r["e2e_lost_total"],
+            "e2e_sequence_errors": run.r["e2e_sequence_errors"], "missed_cycles": c["missed_cycles"]}
+
+
 def run_live(env: Env, stream: Stream, duration: float, filters: list[str]) -> dict:
     """The full-rate run: loss, latency and (socketcan) the candump peer's CPU."""
-    relevant_sent = stream.relevant
-    engine_sent = stream.engine
-    spec = {"mode": "live", "kernel_filters": True, "expect_relevant": relevant_sent}
-    peer: dict = {}
-    if not env.socketcan:
-        sp = env.tmp / "live.pkl"
-        with open(sp, "wb") as f:
-            pickle.dump(stream.frames, f, protocol=pickle.HIGHEST_PROTOCOL)
-        spec["stream"] = str(sp)
-        p, res = env.start_worker("live", spec)
-        r = env.finish_worker(p, res, timeout=duration * 3 + 120)
-        seen = r["spy"]
-        played = r["played_s"]
+    if env.socketcan:
+        run = _play_socketcan(env, "live", stream, filters, None)
     else:
-        log = stream.log
-        p, res = env.start_worker("live", spec)
-        spy_log, peer_log = env.tmp / "spy.log", env.tmp / "peer.log"
-        spy_out, peer_out = open(spy_log, "wb"), open(peer_log, "wb")
-        spy = subprocess.Popen([tool("candump"), "-L", f"{env.channel},{ECU_ENGINE:03X}:C00007FF,{RC_THETA:03X}:C00007FF"],
-                               stdout=spy_out, stderr=subprocess.DEVNULL)
-        cd = subprocess.Popen([tool("candump"), "-L", ",".join([env.channel] + filters)],
-                              stdout=peer_out, stderr=subprocess.DEVNULL)
-        if not (wait_blocked(spy.pid) and wait_blocked(cd.pid)):
-            raise RuntimeError("candump did not start")
-        p.stdin.write("start\n")  # type: ignore[union-attr]
-        p.stdin.flush()  # type: ignore[union-attr]
-        assert p.stdout.readline().strip() == "STARTED"  # type: ignore[union-attr]
-        cd_cpu0 = proc_cpu(cd.pid)
-        rc_cpu0 = proc_cpu(p.pid)
-        t0 = time.perf_counter()
-        pl = subprocess.run([tool("canplayer"), "-I", str(log)])
-        played = time.perf_counter() - t0
-        p.stdin.write("drain\n")  # type: ignore[union-attr]
-        p.stdin.flush()  # type: ignore[union-attr]
-        assert p.stdout.readline().strip() == "DRAINED"  # type: ignore[union-attr]
-        drained = time.perf_counter() - t0 - played
-        cd_cpu1 = proc_cpu(cd.pid)
-        rc_cpu1 = proc_cpu(p.pid)
-        p.stdin.write("stop\n")  # type: ignore[union-attr]
-        p.stdin.flush()  # type: ignore[union-attr]
-        r = env.finish_worker(p, res)
-        for q in (spy, cd):
-            q.send_signal(signal.SIGINT)
-        wait4(spy, 10)
-        wait4(cd, 10)
-        spy_out.close()
-        peer_out.close()
-        seen = parse_candump(spy_log, (ECU_ENGINE, RC_THETA))
-        peer_frames = sum(1 for _ in open(peer_log))
-        peer = {"frames": peer_frames, "cpu_s": cd_cpu1 - cd_cpu0,
-                "cpu_us_per_frame": (cd_cpu1 - cd_cpu0) / max(peer_frames, 1) * 1e6,
-                "railcal_proc_cpu_s": rc_cpu1 - rc_cpu0, "canplayer_exit": pl.returncode, "drain_s": drained}
+        run = _play_virtual(env, "live", stream, duration, None)
+    r, seen, peer = run.r, run.seen, run.peer
     w = window(r)
     c = r["counters"]
-    relevant_rx = r["relevant_processed"]
     out = {
-        "duration_s": duration, "played_s": played, "frames_sent": stream.n, "rate_fps": stream.n / duration,
-        "relevant_sent": relevant_sent, "relevant_received": relevant_rx,
-        "relevant_lost": relevant_sent - relevant_rx, "kernel_drops": c["kernel_drops"],
-        "e2e_lost": r["e2e_lost_total"], "e2e_sequence_errors": r["e2e_sequence_errors"],
-        "engine_frames_sent": engine_sent, "engine_frames_seen_by_spy": sum(1 for x in seen if x[1] == ECU_ENGINE),
-        "cycles": c["cycles"], "missed_cycles": c["missed_cycles"], "rejected": c["frames_rejected"],
+        "duration_s": duration, "played_s": run.played, "frames_sent": stream.n, "rate_fps": stream.n / duration,
+        **_delivery(env, run, stream),
+        "engine_frames_sent": stream.engine, "engine_frames_seen_by_spy": sum(1 for x in seen if x[1] == ECU_ENGINE),
+        "cycles": c["cycles"], "rejected": c["frames_rejected"],
         "rejected_by_reason": c["rejected_by_reason"], "theta_frames": c["frames_tx"],
         "rcvbuf_bytes": r["rcvbuf_bytes"], "latency": latency(seen),
         "cpu_us_per_relevant": w["threads_cpu_s"] / max(w["relevant"], 1) * 1e6,
@@ -843,6 +1037,67 @@ def run_live(env: Env, stream: Stream, duration: float, filters: list[str]) -> d
         peer["cpu_ratio"] = peer["railcal_cpu_us_per_relevant"] / peer["cpu_us_per_frame"]
         out["peer"] = peer
     return out
+
+
+def catch_up(seen: list[tuple[float, int, bytes]], stop: float, release: float) -> dict:
+    """After a stall from ``stop`` to ``release`` (wall s): the time until the first RC_Theta whose
+    CycleRef is the cycle the ECU closed last (the low byte of the newest CycleCounter on the bus at
+    that instant), and the latency of the cycles closed from then on."""
+    current, last_counter, caught = None, None, None
+    closed_in_stall = answered_late = 0
+    after: list[tuple[float, int, bytes]] = []
+    for t, a, d in seen:
+        if a == ECU_ENGINE and len(d) >= 6:
+            cnt = d[4] | d[5] << 8
+            if cnt != last_counter:
+                if last_counter is not None:
+                    current = cnt & 0xFF
+                    closed_in_stall += stop <= t < release
+                last_counter = cnt
+        elif a == RC_THETA and len(d) >= 7 and t > release and caught is None:
+            if d[6] == current:
+                caught = t
+            else:
+                answered_late += 1
+        if caught is not None and t > caught:
+            after.append((t, a, d))
+    return {"stall_s": release - stop, "catch_up_s": caught - release if caught is not None else float("nan"),
+            "cycles_closed_in_stall": closed_in_stall, "stale_answers_after_release": answered_late,
+            "latency_after": latency(after)}
+
+
+def run_stall(env: Env, stream: Stream, duration: float, stall: dict) -> dict:
+    """The full-rate stream with the daemon stopped for ``stall["for_s"]`` from ``stall["at_s"]`` on
+    (socketcan: SIGSTOP/SIGCONT of its process, frames wait in its socket; virtual: its bus ``recv``
+    held, frames wait in the bus queue): catch-up time and frames lost."""
+    if env.socketcan:
+        run = _play_socketcan(env, "stall", stream, None, stall)
+    else:
+        run = _play_virtual(env, "stall", stream, duration, stall)
+    if "release" not in run.edges:
+        raise RuntimeError(f"stall: the daemon was not released ({run.edges})")
+    return {"duration_s": duration, "played_s": run.played, "frames_sent": stream.n,
+            "method": "SIGSTOP/SIGCONT of the daemon process" if env.socketcan else "bus recv held (virtual)",
+            **_delivery(env, run, stream), **catch_up(run.seen, run.edges["stop"], run.edges["release"])}
+
+
+def run_anchor(env: Env, name: str, stream: Stream, last_counter: int) -> dict:
+    """The naive python-can + cantools loop (``naive_worker``) on one capacity backlog."""
+    bl = env.tmp / f"backlog-anchor-{name}.pkl"
+    with open(bl, "wb") as f:
+        pickle.dump(stream.frames, f, protocol=pickle.HIGHEST_PROTOCOL)
+    p, res = env.start_worker(f"anchor-{name}", {"mode": "naive", "backlog": str(bl), "mark_first": 20,
+                                                 "mark_last": last_counter})
+    r = env.finish_worker(p, res)
+    if "b" not in r["marks"] or "a" not in r["marks"]:
+        raise RuntimeError(f"anchor {name}: the loop did not reach cycle {last_counter} ({r['cycles']} cycles)")
+    a, b = r["marks"]["a"], r["marks"]["b"]
+    cycles = b["cycles"] - a["cycles"]
+    cpu = b["cpu"] - a["cpu"]
+    relevant = cycles * len(RELEVANT_IDS)
+    return {"name": name, "cycles": cycles, "cpu_s": cpu, "wall_s": b["wall"] - a["wall"],
+            "cpu_us_per_relevant": cpu / relevant * 1e6, "cpu_us_per_cycle": cpu / cycles * 1e6,
+            "relevant_per_core_s": relevant / cpu if cpu > 0 else float("inf")}
 
 
 def run_compute(cycles: list[list[tuple[int, bytes]]], state_dir: Path) -> dict:
@@ -978,6 +1233,65 @@ def fmt(x: object, spec: str = ".1f") -> str:
     return format(x, spec) if isinstance(x, (int, float)) else str(x)
 
 
+def _cycle_cpu_us(cap_row: dict) -> float:
+    """Daemon CPU per engine cycle in a capacity run: relevant frames per cycle x CPU per relevant frame."""
+    return len(RELEVANT_IDS) * cap_row["cpu_us_per_relevant"]
+
+
+def _report_anchor(anchor: list | None, cap: list) -> list[str]:
+    if not anchor:
+        return []
+    rows = {r["name"]: r for r in cap}
+    L = ["   anchor: a naive python-can + cantools loop on the same bus and backlog (recv, db.decode_message per "
+         "frame, dict of the latest values, db.encode_message + send per cycle; no E2E, no model)",
+         f"   {'condition':28s} {'railcal us/frame':>16s} {'naive us/frame':>14s} {'ratio':>6s} "
+         f"{'railcal us/cycle':>16s} {'naive us/cycle':>14s}"]
+    for a in anchor:
+        r = rows.get(a["name"])
+        if r is None:
+            continue
+        label = "quiet bus" if not r["flood"] else "flood, kernel_filters=true"
+        L.append(f"   {label:28s} {r['cpu_us_per_relevant']:16.1f} {a['cpu_us_per_relevant']:14.1f} "
+                 f"{r['cpu_us_per_relevant'] / a['cpu_us_per_relevant']:6.2f} {_cycle_cpu_us(r):16.1f} "
+                 f"{a['cpu_us_per_cycle']:14.1f}")
+    return L
+
+
+def _report_cycle_cpu_share(co: dict, cap: list | None) -> list[str]:
+    """theta_frame p50 beside the whole per-cycle daemon CPU of the quiet capacity run."""
+    if not cap:
+        return ["   (theta_frame share of the per-cycle daemon CPU: needs the capacity section)"]
+    q = cap[0]
+    per_cycle = _cycle_cpu_us(q)
+    return [f"   theta_frame p50 {co['encode_us_p50']:.1f} us of the daemon's CPU per cycle {per_cycle:.1f} us "
+            f"({len(RELEVANT_IDS)} relevant frames x {q['cpu_us_per_relevant']:.1f} us, {q['name']} capacity run): "
+            f"share {co['encode_us_p50'] / per_cycle:.3f}"]
+
+
+def _report_stall(st: dict | None) -> list[str]:
+    if not st:
+        return []
+    lost = st["relevant_lost"] + st["kernel_drops"] + st["e2e_lost"] + st["e2e_sequence_errors"]
+    ok = st["catch_up_s"] <= TARGETS["catch_up_s"] and lost == 0
+    la = st["latency_after"]
+    return ["", f"7. stall: {st['method']} for {st['stall_s']:.3f} s under the full flood "
+                f"({st['frames_sent']} frames in {st['duration_s']:g} s, {st['cycles_closed_in_stall']} cycles closed "
+                f"meanwhile)",
+            f"   catch-up (release -> first RC_Theta for the current cycle) {st['catch_up_s'] * 1e3:.1f} ms, "
+            f"{st['stale_answers_after_release']} answers for older cycles before it; relevant lost "
+            f"{st['relevant_lost']}, kernel drops {st['kernel_drops']}, E2E gaps {st['e2e_lost']}, E2E sequence "
+            f"errors {st['e2e_sequence_errors']} -> {'PASS' if ok else 'FAIL'} (target catch-up <= "
+            f"{TARGETS['catch_up_s']:g} s, 0 lost)",
+            f"   afterwards: {la['answered']} of {la['cycles']} cycles answered, p50 {la['p50_ms']:.3f} ms, "
+            f"p99 {la['p99_ms']:.3f} ms, max {la['max_ms']:.3f} ms"]
+
+
+def _railcal_origin() -> str:
+    """Where the measured railcal package comes from (this tree, or a baseline copy on PYTHONPATH)."""
+    import railcal
+    return str(Path(railcal.__file__).resolve().parent)
+
+
 def report(res: dict) -> str:
     L = []
     m = res["meta"]
@@ -1000,6 +1314,7 @@ def report(res: dict) -> str:
         if cd:
             L.append(f"   {'candump (same quiet backlog)':28s} {cd['frames_per_s']:10.0f} {cd['frames_per_core_s']:10.0f} "
                      f"{cd['cpu_us_per_frame']:11.1f}")
+        L.extend(_report_anchor(res.get("anchor"), cap))
     lv = res.get("loss")
     if lv:
         L.append("")
@@ -1022,9 +1337,13 @@ def report(res: dict) -> str:
         L.append("")
         L.append(f"3. latency ECU_Engine (new CycleCounter) -> RC_Theta (CycleRef), "
                  f"{'candump kernel timestamps' if m['interface'] == 'socketcan' else 'spy bus timestamps'}")
+        n_min = TARGETS["latency_cycles"]
         L.append(f"   cycles {la['cycles']}  answered {la['answered']}  p50 {la['p50_ms']:.3f} ms  p99 {la['p99_ms']:.3f} ms  "
-                 f"max {la['max_ms']:.3f} ms  -> {'PASS' if la['p99_ms'] < tgt and la['cycles'] >= 5000 else 'FAIL'} "
-                 f"(target p99 < {tgt:g} ms over >= 5000 cycles)")
+                 f"max {la['max_ms']:.3f} ms  -> {'PASS' if la['p99_ms'] < tgt and la['cycles'] >= n_min else 'FAIL'} "
+                 f"(target p99 < {tgt:g} ms over >= {n_min} cycles)")
+        L.append("   answered within the half-cycle latch window: " + ", ".join(
+            f"{w:g} ms {fmt(la.get(f'within_{w:g}ms'), '.2%')}" for w in LATCH_WINDOWS_MS)
+            + " (6000 rpm with emulation discounted, 1200 rpm)")
     co = res.get("compute")
     if co:
         L.append("")
@@ -1034,6 +1353,7 @@ def report(res: dict) -> str:
                  f"total p50 {co['total_us_p50']:.1f} / p99 {co['total_us_p99']:.1f} us; theta_frame share of the "
                  f"total p50 {co['encode_us_p50'] / co['total_us_p50']:.2f} -> "
                  f"{'PASS' if co['encode_us_p50'] <= 0.1 * co['total_us_p50'] else 'FAIL'} (target <= 0.10)")
+        L.extend(_report_cycle_cpu_share(co, cap))
     pe = (lv or {}).get("peer")
     cd = res.get("candump_capacity")
     if pe or cd:
@@ -1042,7 +1362,7 @@ def report(res: dict) -> str:
         if pe:
             L.append(f"   live run: railcal {pe['railcal_cpu_us_per_relevant']:.1f} us/frame (/proc utime+stime), "
                      f"candump {pe['cpu_us_per_frame']:.1f} us/frame over {pe['frames']} frames -> CPU ratio "
-                     f"{pe['cpu_ratio']:.2f}x  ({'PASS' if pe['cpu_ratio'] <= TARGETS['vm_cpu_ratio'] else 'FAIL'}, target <= 5x)")
+                     f"{pe['cpu_ratio']:.2f}x  ({'PASS' if pe['cpu_ratio'] <= TARGETS['vm_cpu_ratio'] else 'FAIL'}, target <= {TARGETS['vm_cpu_ratio']:g}x)")
             L.append(f"   frames/s received in that run: railcal {lv['relevant_received'] / lv['played_s']:.0f}, "
                      f"candump {pe['frames'] / lv['played_s']:.0f} -> ratio "
                      f"{lv['relevant_received'] / max(pe['frames'], 1):.3f}")
@@ -1061,6 +1381,7 @@ def report(res: dict) -> str:
             L.append(f"6. generated decoders {', '.join(ve['compiled'])} vs reference (cantools decode, E2EChecker, "
                      f"E2EStateMachine): {ve['frames']} frames ({ve['faults']} faults), {ve['mismatches']} mismatches; "
                      f"{ve['signal_checks']} signal values vs Message.decode, {ve['signal_mismatches']} mismatches")
+    L.extend(_report_stall(res.get("stall")))
     if cap and m["interface"] == "virtual":
         q = cap[0]
         L.append("")
@@ -1086,7 +1407,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--backlog-cycles", type=int, default=None,
                     help="engine cycles in the quiet backlog (default: 12000 virtual, 1500 socketcan)")
     ap.add_argument("--flood-ratio", type=int, default=10, help="unrelated frames per relevant one in the flood backlog")
-    ap.add_argument("--only", default="verify,compute,capacity,loss", help="sections to run (comma separated)")
+    ap.add_argument("--only", default="verify,compute,capacity,anchor,loss,stall",
+                    help="sections to run (comma separated; anchor: the naive python-can + cantools loop, virtual only)")
+    ap.add_argument("--stall-s", type=float, default=1.0, help="how long the daemon is stopped in the stall run, s")
     ap.add_argument("--cache", default=None, help="where generated ECU streams are kept (default out/bench/cache)")
     ap.add_argument("--prepare", action="store_true", help="only generate (and cache) the ECU streams, then exit")
     ap.add_argument("--seed", type=int, default=1)
@@ -1108,7 +1431,10 @@ def main(argv: list[str] | None = None) -> int:
     flood_cycles = max(60, backlog_cycles // (4 if sc else 6))
     live_cycles = int(round(duration * a.cycles_per_s))
     verify_cycles = (100 if sc else 600) if quick else (500 if sc else 4000)
-    need = max(backlog_cycles, flood_cycles, live_cycles, verify_cycles) + 2
+    stall = {"at_s": 1.5 if quick else 3.0, "for_s": a.stall_s}
+    stall_duration = stall["at_s"] + a.stall_s + (1.5 if quick else 4.0)
+    stall_cycles = int(round(stall_duration * a.cycles_per_s))
+    need = max(backlog_cycles, flood_cycles, live_cycles, verify_cycles, stall_cycles) + 2
     env = Env(a)
     sections = {s.strip() for s in a.only.split(",") if s.strip()}
     if sc and not a.prepare:
@@ -1126,7 +1452,9 @@ def main(argv: list[str] | None = None) -> int:
                     ("flood", lambda: backlog_stream(cycles[:flood_cycles], a.flood_ratio, a.seed + 1),
                      [flood_cycles, a.flood_ratio, a.seed]),
                     ("live", lambda: mixed_stream(cycles[:live_cycles], a.rate, a.cycles_per_s, a.seed + 2),
-                     [live_cycles, a.rate, a.cycles_per_s, a.seed])):
+                     [live_cycles, a.rate, a.cycles_per_s, a.seed]),
+                    ("stall", lambda: mixed_stream(cycles[:stall_cycles], a.rate, a.cycles_per_s, a.seed + 3),
+                     [stall_cycles, a.rate, a.cycles_per_s, a.seed])):
                 built[name] = make_stream(name, build, params, sc, env.channel, env.cache)
         return built
 
@@ -1141,7 +1469,8 @@ def main(argv: list[str] | None = None) -> int:
         "python": platform.python_version(), "kernel": platform.release(), "cpus": os.cpu_count(),
         "loadavg": " ".join(f"{x:.1f}" for x in os.getloadavg()), "quick": quick, "flood_ratio": a.flood_ratio,
         "cycles_per_s": a.cycles_per_s, "rate": a.rate, "duration_s": duration, "backlog_cycles": backlog_cycles,
-        "flood_cycles": flood_cycles, "scenario": SCENARIO}}
+        "flood_cycles": flood_cycles, "scenario": SCENARIO, "stall": stall, "stall_duration_s": stall_duration,
+        "railcal": _railcal_origin()}}
     cfg = bench_config(a.interface, env.channel, env.tmp / "state-cfg")
     try:
         if "verify" in sections:
@@ -1158,6 +1487,10 @@ def main(argv: list[str] | None = None) -> int:
                                             ("flood-nofilters", flood, flood_cycles, False, True)):
                 print(f"[{time.perf_counter() - t_start:4.0f} s] capacity: {name} ({stream.n} frames) ...", flush=True)
                 res["capacity"].append(run_capacity(env, name, stream, n - 1, kf, fl, a.flood_ratio))
+                if "anchor" in sections and not sc and kf:
+                    print(f"[{time.perf_counter() - t_start:4.0f} s] anchor: naive python-can + cantools loop, {name} ...",
+                          flush=True)
+                    res.setdefault("anchor", []).append(run_anchor(env, name, stream, n - 1))
             if sc:
                 print(f"[{time.perf_counter() - t_start:4.0f} s] capacity: candump on the quiet backlog ...", flush=True)
                 res["candump_capacity"] = run_candump_capacity(env, quiet, candump_filters(cfg))
@@ -1165,6 +1498,11 @@ def main(argv: list[str] | None = None) -> int:
             live = streams()["live"]
             print(f"[{time.perf_counter() - t_start:4.0f} s] loss/latency: {live.n} frames over {duration:.0f} s ...", flush=True)
             res["loss"] = run_live(env, live, duration, candump_filters(cfg) if sc else [])
+        if "stall" in sections:
+            st = streams()["stall"]
+            print(f"[{time.perf_counter() - t_start:4.0f} s] stall: daemon stopped {a.stall_s:g} s at "
+                  f"{stall['at_s']:g} s of {stall_duration:g} s ({st.n} frames) ...", flush=True)
+            res["stall"] = run_stall(env, st, stall_duration, stall)
     finally:
         res["meta"]["elapsed_s"] = time.perf_counter() - t_start
         if a.json:
