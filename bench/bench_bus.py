@@ -1393,6 +1393,64 @@ def report(res: dict) -> str:
 
 
 # ------------------------------------------------------------------------------------------------
+def _without(argv: list[str], options: tuple[str, ...]) -> list[str]:
+    """``argv`` without these options (each takes one value: ``--opt V`` or ``--opt=V``)."""
+    out, skip = [], False
+    for x in argv:
+        if skip:
+            skip = False
+        elif x in options:
+            skip = True
+        elif not x.startswith(tuple(o + "=" for o in options)):
+            out.append(x)
+    return out
+
+
+def run_repeated(a: argparse.Namespace, argv: list[str]) -> int:
+    """``--repeat N`` / ``--baseline DIR``: this script N times on this tree and, with a baseline, N
+    times with DIR first on PYTHONPATH, interleaved (run 1, baseline 1, run 2, ...) so that both see
+    the same machine state; every run writes its JSON next to ``--json``, which gets the medians."""
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    import median
+
+    if a.repeat < 1:
+        raise SystemExit("error: --repeat must be >= 1")
+    if a.baseline and not (Path(a.baseline) / "railcal" / "__init__.py").is_file():
+        raise SystemExit(f"error: --baseline {a.baseline}: no railcal/__init__.py in it (a copy of the package "
+                         f"arranged as `railcal`, e.g. bench/baseline.py REV DIR)")
+    out = Path(a.json) if a.json else ROOT / "out" / "bench" / \
+        ("bench-vm.json" if a.interface == "socketcan" else "bench.json")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    child = [sys.executable, str(Path(__file__).resolve()), *_without(argv, ("--repeat", "--baseline", "--json"))]
+    kinds = [("run", None)] + ([("base", str(Path(a.baseline).resolve()))] if a.baseline else [])
+    files: dict[str, list[str]] = {"run": [], "base": []}
+    failed = []
+    for i in range(1, a.repeat + 1):
+        for kind, pypath in kinds:
+            path = out.with_name(f"{out.stem}-{kind}{i}{out.suffix}")
+            path.unlink(missing_ok=True)
+            env = dict(os.environ)
+            if pypath:
+                env["PYTHONPATH"] = os.pathsep.join(p for p in (pypath, env.get("PYTHONPATH")) if p)
+            label = "baseline " + pypath if pypath else "this tree"
+            print(f"=== {kind} {i}/{a.repeat}: {label}", flush=True)
+            rc = subprocess.run([*child, "--json", str(path)], env=env).returncode
+            if rc != 0 or not path.exists():
+                failed.append(f"{kind}{i} (exit {rc})")
+            if path.exists():
+                files[kind].append(str(path))
+    runs, base = median.load(files["run"]), median.load(files["base"])
+    summary = median.summarise(runs, base)
+    print()
+    print(median.table(summary, len(runs), len(base)))
+    if failed:
+        print(f"failed runs: {', '.join(failed)}")
+    out.write_text(json.dumps({"repeat": a.repeat, "baseline_path": a.baseline, "runs": files["run"],
+                               "baseline": files["base"], "failed": failed, "summary": summary}, indent=2))
+    print(f"figures: {out}")
+    return 1 if failed else 0
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--interface", choices=("virtual", "socketcan"), default="virtual")
@@ -1415,11 +1473,18 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--pin", type=int, default=None, metavar="CPU",
                     help="pin the daemon process (both its threads) to this CPU, as systemd CPUAffinity= would")
+    ap.add_argument("--repeat", type=int, default=1, metavar="N",
+                    help="run the whole benchmark N times (separate processes) and print the medians and spread")
+    ap.add_argument("--baseline", default=None, metavar="DIR",
+                    help="also run it with DIR (holding a baseline copy of the `railcal` package) first on "
+                         "PYTHONPATH, interleaved with the runs of this tree; medians side by side, as ratios")
     ap.add_argument("--worker", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--profile", default=None, help=argparse.SUPPRESS)  # DIR: cProfile the daemon threads
     a = ap.parse_args(argv)
     if a.worker:
         return worker(a.worker)
+    if (a.repeat > 1 or a.baseline) and not a.prepare:
+        return run_repeated(a, sys.argv[1:] if argv is None else list(argv))
 
     t_start = time.perf_counter()
     import logging
@@ -1470,7 +1535,8 @@ def main(argv: list[str] | None = None) -> int:
         "loadavg": " ".join(f"{x:.1f}" for x in os.getloadavg()), "quick": quick, "flood_ratio": a.flood_ratio,
         "cycles_per_s": a.cycles_per_s, "rate": a.rate, "duration_s": duration, "backlog_cycles": backlog_cycles,
         "flood_cycles": flood_cycles, "scenario": SCENARIO, "stall": stall, "stall_duration_s": stall_duration,
-        "railcal": _railcal_origin()}}
+        "railcal": _railcal_origin(),
+        "relevant_per_cycle": len(RELEVANT_IDS)}}
     cfg = bench_config(a.interface, env.channel, env.tmp / "state-cfg")
     try:
         if "verify" in sections:
