@@ -1,4 +1,5 @@
-"""Bench-engineer tools: dump-dbc, replay, record, monitor, status, plot.
+"""Bench-engineer tools: dump-dbc, replay, record, monitor, status, plot; and the bus benchmark's
+repeat/median tooling (bench/bench_bus.py --repeat --baseline, bench/median.py, bench/baseline.py).
 
 Real data, no mocks: the replay fixture is a real recording, the live tests run the ECU simulator
 and the daemon in threads on a python-can ``virtual`` bus and the tools listen to it. The commands
@@ -422,6 +423,58 @@ def test_status_of_a_silent_bus_exits_1_and_still_reports_the_state_dir(tmp_path
     assert rep["daemon_running"] is False and rep["bus"]["status_seen"] is False
     assert rep["state"]["directory"] == str(tmp_path) and rep["state"]["used"] is None
     assert any("no usable state generation" in p for p in rep["state"]["problems"])
+
+
+BENCH = Path(__file__).resolve().parents[2] / "bench"
+
+
+def test_bench_medians_of_repeated_runs_beside_a_baseline_copy(tmp_path):
+    """Two real runs of the benchmark's compute section on this tree and two on a baseline copy of HEAD
+    (bench/baseline.py), interleaved by ``bench_bus.py --repeat 2 --baseline``: the summary holds the
+    median, min and max of each figure and the ratio to the baseline's median; bench/median.py on the
+    same JSON files gives the same summary."""
+    import statistics
+    import subprocess
+    import sys
+
+    root = BENCH.parent
+    if not (root / ".git").exists():
+        pytest.skip("bench/baseline.py needs a git checkout")
+    base = tmp_path / "base"
+    subprocess.run([sys.executable, str(BENCH / "baseline.py"), "HEAD", str(base)], check=True, capture_output=True)
+    assert (base / "railcal" / "__init__.py").is_file() and (base / "railcal" / "dbc" / "railcal.dbc").is_file()
+    out = tmp_path / "bench.json"
+    p = subprocess.run([sys.executable, str(BENCH / "bench_bus.py"), "--quick", "--only", "compute", "--repeat", "2",
+                        "--baseline", str(base), "--cache", str(tmp_path / "cache"), "--json", str(out)],
+                       capture_output=True, text=True, cwd=tmp_path)
+    assert p.returncode == 0, p.stdout[-3000:] + p.stderr[-3000:]
+    summary = json.loads(out.read_text())
+    assert summary["failed"] == [] and len(summary["runs"]) == 2 and len(summary["baseline"]) == 2
+    runs = [json.loads(Path(f).read_text()) for f in summary["runs"]]
+    bases = [json.loads(Path(f).read_text()) for f in summary["baseline"]]
+    assert {r["meta"]["railcal"] for r in bases} == {str((base / "railcal").resolve())}
+    assert all(r["meta"]["railcal"] != str((base / "railcal").resolve()) for r in runs)
+    row = summary["summary"]["compute.total_us_p50"]
+    vals = [r["compute"]["total_us_p50"] for r in runs]
+    bvals = [r["compute"]["total_us_p50"] for r in bases]
+    assert row["n"] == 2 and row["median"] == pytest.approx(statistics.median(vals))
+    assert (row["min"], row["max"]) == (min(vals), max(vals))
+    assert row["base_median"] == pytest.approx(statistics.median(bvals))
+    assert row["ratio"] == pytest.approx(row["median"] / row["base_median"])
+    assert "latency.p99_ms" not in summary["summary"]  # a section that was not run gives no figure
+    assert "compute.total_us_p50" in p.stdout and "ratio" in p.stdout
+
+    again = tmp_path / "median.json"
+    m = subprocess.run([sys.executable, str(BENCH / "median.py"), *summary["runs"], "--baseline", *summary["baseline"],
+                        "--json", str(again)], capture_output=True, text=True)
+    assert m.returncode == 0, m.stderr
+    assert json.loads(again.read_text())["summary"] == summary["summary"]
+    assert "compute.theta_frame_share_of_total" in m.stdout
+
+    bad = tmp_path / "other.json"
+    bad.write_text(json.dumps({"meta": {}, "something": 1}))
+    m = subprocess.run([sys.executable, str(BENCH / "median.py"), str(bad)], capture_output=True, text=True)
+    assert m.returncode == 1 and "no figures" in m.stderr and "Traceback" not in m.stderr
 
 
 if __name__ == "__main__":
