@@ -1077,6 +1077,7 @@ def run_stall(env: Env, stream: Stream, duration: float, stall: dict) -> dict:
     if "release" not in run.edges:
         raise RuntimeError(f"stall: the daemon was not released ({run.edges})")
     return {"duration_s": duration, "played_s": run.played, "frames_sent": stream.n,
+            "rcvbuf_bytes": run.r["rcvbuf_bytes"], "after_release_s": duration - stall["at_s"] - stall["for_s"],
             "method": "SIGSTOP/SIGCONT of the daemon process" if env.socketcan else "bus recv held (virtual)",
             **_delivery(env, run, stream), **catch_up(run.seen, run.edges["stop"], run.edges["release"])}
 
@@ -1274,10 +1275,12 @@ def _report_stall(st: dict | None) -> list[str]:
     lost = st["relevant_lost"] + st["kernel_drops"] + st["e2e_lost"] + st["e2e_sequence_errors"]
     ok = st["catch_up_s"] <= TARGETS["catch_up_s"] and lost == 0
     la = st["latency_after"]
+    caught = (f"{st['catch_up_s'] * 1e3:.1f} ms" if st["catch_up_s"] == st["catch_up_s"]
+              else f"not reached in the {st['after_release_s']:g} s after release")
     return ["", f"7. stall: {st['method']} for {st['stall_s']:.3f} s under the full flood "
                 f"({st['frames_sent']} frames in {st['duration_s']:g} s, {st['cycles_closed_in_stall']} cycles closed "
-                f"meanwhile)",
-            f"   catch-up (release -> first RC_Theta for the current cycle) {st['catch_up_s'] * 1e3:.1f} ms, "
+                f"meanwhile, SO_RCVBUF {fmt(st['rcvbuf_bytes'], 'd')} B)",
+            f"   catch-up (release -> first RC_Theta for the current cycle) {caught}, "
             f"{st['stale_answers_after_release']} answers for older cycles before it; relevant lost "
             f"{st['relevant_lost']}, kernel drops {st['kernel_drops']}, E2E gaps {st['e2e_lost']}, E2E sequence "
             f"errors {st['e2e_sequence_errors']} -> {'PASS' if ok else 'FAIL'} (target catch-up <= "
