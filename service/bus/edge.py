@@ -152,7 +152,7 @@ class BusEdge:
         if sock is not None:
             try:
                 if c.receive_buffer_bytes:
-                    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, c.receive_buffer_bytes)
+                    self._set_receive_buffer(sock, c.receive_buffer_bytes)
                 sock.setsockopt(socket.SOL_SOCKET, SO_RXQ_OVFL, 1)
             except OSError as exc:
                 bus.shutdown()
@@ -171,6 +171,26 @@ class BusEdge:
         self.up.set()
         log.info("bus open", extra={"interface": c.interface, "channel": c.channel,
                                     "filters": len(self.filters or [])})
+
+    def _set_receive_buffer(self, sock: socket.socket, want: int) -> None:
+        """SO_RCVBUF of ``want`` bytes. The kernel caps SO_RCVBUF at ``net.core.rmem_max`` (often
+        212,992 B: a few hundred frames, less than one stalled second at a busy bus's rate); with
+        CAP_NET_ADMIN SO_RCVBUFFORCE goes past the cap, otherwise the granted size is logged with the
+        sysctl that raises it. (Linux reports twice the requested size: its bookkeeping overhead.)"""
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, want)
+        got = sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
+        if got >= 2 * want:
+            return
+        force = getattr(socket, "SO_RCVBUFFORCE", 33)
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, force, want)
+            got = sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
+        except OSError:  # EPERM without CAP_NET_ADMIN: keep what SO_RCVBUF granted
+            pass
+        if got < 2 * want:
+            log.warning("receive buffer smaller than configured: raise net.core.rmem_max "
+                        "(sysctl -w net.core.rmem_max=N) or run with CAP_NET_ADMIN",
+                        extra={"channel": self.cfg.channel, "requested_bytes": want, "granted_bytes": got // 2})
 
     def _check_link_up(self) -> None:
         flags = Path(f"/sys/class/net/{self.cfg.channel}/flags")
