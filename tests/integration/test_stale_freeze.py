@@ -11,8 +11,8 @@ import math
 from conftest import FrameFactory, daemon_config
 
 from railcal.codec.inputs import InputCodec
-from railcal.daemon.assembler import CycleAssembler
 from railcal.codec.status import Freeze
+from railcal.daemon.assembler import CycleAssembler
 from railcal.daemon.learner import CycleResult, Learner
 
 CYCLE_S = 0.1  # 1200 rpm

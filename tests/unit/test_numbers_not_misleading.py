@@ -12,10 +12,17 @@ from typer.testing import CliRunner
 
 from railcal.cli.app import app
 from railcal.numerics.criterion import evaluate
-from railcal.numerics.tuning import DESIGN_THETA, design_for_fuel, design_gamma, design_gains
+from railcal.numerics.tuning import DESIGN_THETA, design_for_fuel, design_gains, design_gamma
 from railcal.scenario import load_scenario
-from railcal.sim.offline import (MG, assumed_sensor, design_for_point, expected_theta, point_coefficients,
-                                 simulate_full, summarise)
+from railcal.sim.offline import (
+    MG,
+    assumed_sensor,
+    design_for_point,
+    expected_theta,
+    point_coefficients,
+    simulate_full,
+    summarise,
+)
 from railcal.sim.report import apply_overrides, fuel_rows, theta_figures
 
 runner = CliRunner()
