@@ -11,11 +11,15 @@ the numerics get SI values through the ``to_*`` helpers.
 from __future__ import annotations
 
 import math
+import os
 import tomllib
+import types
+import typing
 from pathlib import Path
-from typing import Annotated, Literal, TypeVar
+from typing import Annotated, Any, Literal, TypeVar
 
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import (AfterValidator, BaseModel, ConfigDict, Field, ValidationError, ValidationInfo, field_validator,
+                      model_validator)
 
 from railcal.errors import ConfigError
 from railcal.numerics.cells import cell_index
@@ -45,10 +49,32 @@ def _diagnostic_band(v: float | tuple[float, float]) -> float | tuple[float, flo
     return v
 
 
+def _plain_types(annotation: Any) -> set[type]:
+    """The classes an annotation admits at its top level (``bool | None`` -> {bool, NoneType})."""
+    if typing.get_origin(annotation) in (typing.Union, types.UnionType):
+        return {a for a in typing.get_args(annotation) if isinstance(a, type)}
+    return {annotation} if isinstance(annotation, type) else set()
+
+
 class Strict(BaseModel):
-    """Base: unknown keys are errors, values are validated on assignment, NaN is refused."""
+    """Base: unknown keys are errors, values are validated on assignment, NaN is refused, and a
+    boolean key takes only a boolean (pydantic's lax mode would read ``"yes"``, ``"off"`` or ``1``
+    as one), a number key never a boolean."""
 
     model_config = ConfigDict(extra="forbid", validate_assignment=True, allow_inf_nan=False)
+
+    @field_validator("*", mode="before")
+    @classmethod
+    def _strict_bools(cls, v: Any, info: ValidationInfo) -> Any:
+        field = cls.model_fields.get(info.field_name or "")
+        if field is None or v is None:
+            return v
+        kinds = _plain_types(field.annotation)
+        if bool in kinds and not isinstance(v, bool):
+            raise ValueError(f"must be true or false (a TOML boolean), got {v!r}")
+        if isinstance(v, bool) and bool not in kinds and kinds & {int, float}:
+            raise ValueError(f"must be a number, got the boolean {str(v).lower()}")
+        return v
 
 
 class EngineSection(Strict):
@@ -123,6 +149,9 @@ class LearningSection(Strict):
         (0.82, 1.23), description="plausible learned mean theta [low, high] (honest injectors settle in "
         "[0.85, 1.20]; paper case 2's sensor bias heads to 0.73), or x for [1 - x, 1 + x]")
     diagnostic_debounce_cycles: int = Field(20, ge=1)
+    allow_outside_criterion: bool = Field(
+        False, description="let check-config and the daemon accept fixed gains that violate criterion (54') at the "
+        "checked operating points (railcal.daemon.preflight.criterion_check); default: refused")
 
     @field_validator("gains")
     @classmethod
@@ -135,6 +164,9 @@ class LearningSection(Strict):
 
     @model_validator(mode="after")
     def _lead(self) -> "LearningSection":
+        if not self.theta_min < self.theta_max:
+            raise ValueError(f"theta_min ({self.theta_min:g}) must be below theta_max ({self.theta_max:g}): "
+                             "equal bounds leave nothing to learn")
         if self.lead != "auto" and not 1 <= self.lead <= self.cycles_per_iteration:
             raise ValueError("lead must be in 1..cycles_per_iteration, or 'auto'")
         return self
@@ -180,18 +212,37 @@ class GuardSection(Strict):
     fuel_min_mg: float = Field(1.0, ge=0, description="below this: fuel cut-off, no learning")
 
 
-class CellsSection(Strict):
-    """Operating-point cells, each with its own learned theta (one cell by default)."""
+MAX_CELLS = 256
+"""Largest cell grid, (speed edges + 1) x (fuel edges + 1): the bench frame's 8-bit ``RC_Theta.Cell``
+numbers 0..255, and the learned state stays small (at most 256 x cycles_per_iteration (<= 1000)
+pattern values, about 6 MB of JSON per state generation at the largest, 60 kB at N = 10)."""
 
-    speed_edges_rpm: list[float] = []
-    fuel_edges_mg: list[float] = []
+
+class CellsSection(Strict):
+    """Operating-point cells, each with its own learned theta (one cell by default).
+
+    At most :data:`MAX_CELLS` (256) cells: e.g. 15 speed edges x 15 fuel edges.
+    """
+
+    speed_edges_rpm: list[float] = Field([], description="speed band edges, rpm; cells = (speed edges + 1) x "
+                                         "(fuel edges + 1) <= 256")
+    fuel_edges_mg: list[float] = Field([], description="desired-fuel band edges, mg per cylinder per cycle")
 
     @field_validator("speed_edges_rpm", "fuel_edges_mg")
     @classmethod
     def _sorted(cls, v: list[float]) -> list[float]:
+        if len(v) >= MAX_CELLS:
+            raise ValueError(f"{len(v)} edges: at most {MAX_CELLS - 1} (the grid has at most {MAX_CELLS} cells)")
         if any(b <= a for a, b in zip(v, v[1:])):
             raise ValueError("edges must be strictly increasing")
         return v
+
+    @model_validator(mode="after")
+    def _size(self) -> "CellsSection":
+        if self.count > MAX_CELLS:
+            raise ValueError(f"{len(self.speed_edges_rpm) + 1} x {len(self.fuel_edges_mg) + 1} = {self.count} cells: "
+                             f"at most {MAX_CELLS} (RC_Theta.Cell is 8 bits; each cell's pattern is saved in the state)")
+        return self
 
     @property
     def count(self) -> int:
@@ -219,16 +270,42 @@ def format_validation_error(err: ValidationError, source: str) -> str:
     return "\n".join(lines)
 
 
-def load_toml_model(model: type[M], path: str | Path, text: str | None = None) -> M:
-    """Read a TOML file into ``model``; any problem becomes a :class:`ConfigError` naming key and reason."""
+def read_toml(path: str | Path, text: str | None = None) -> dict[str, Any]:
+    """Parse a TOML file (or ``text``, read from ``path``); every way reading it can fail becomes a
+    :class:`ConfigError` ``path: reason`` (missing, a directory, no permission, not UTF-8, nested too
+    deeply for the parser, TOML syntax, any other I/O error).
+    """
     path = Path(path)
     try:
-        raw = tomllib.loads(text) if text is not None else tomllib.loads(path.read_text())
-    except FileNotFoundError as exc:
-        raise ConfigError(f"{path}: file not found") from exc
+        if text is None:
+            with open(path, "rb") as f:  # TOML is UTF-8 whatever the locale: decode strictly here
+                data = f.read()
+            text = data.decode("utf-8")
+        return tomllib.loads(text)
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: file not found") from None
+    except IsADirectoryError:
+        raise ConfigError(f"{path}: is a directory, not a TOML file") from None
+    except PermissionError:
+        raise ConfigError(f"{path}: permission denied (reading it as uid {os.getuid()})") from None
+    except UnicodeDecodeError as exc:
+        byte = exc.object[exc.start:exc.start + 1].hex() if isinstance(exc.object, (bytes, bytearray)) else "?"
+        raise ConfigError(f"{path}: not UTF-8 text (byte 0x{byte} at offset {exc.start})") from None
+    except RecursionError:
+        raise ConfigError(f"{path}: nested too deeply to read (arrays or tables within each other)") from None
     except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{path}: TOML syntax error: {exc}") from exc
+        raise ConfigError(f"{path}: TOML syntax error: {exc}") from None
+    except OSError as exc:
+        raise ConfigError(f"{path}: {exc.strerror or exc}") from None
+
+
+def load_toml_model(model: type[M], path: str | Path, text: str | None = None) -> M:
+    """Read a TOML file into ``model``; any problem becomes a :class:`ConfigError` naming key and reason
+    (reading: :func:`read_toml`; content: one ``path: key.path: reason`` line per problem)."""
+    raw = read_toml(path, text)
     try:
         return model.model_validate(raw)
+    except RecursionError:
+        raise ConfigError(f"{path}: nested too deeply to validate") from None
     except ValidationError as exc:
         raise ConfigError(format_validation_error(exc, str(path))) from None
