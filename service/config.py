@@ -76,6 +76,9 @@ class InputSpec(XcpInputSpec):
     @model_validator(mode="after")
     def _source(self) -> "InputSpec":
         input_source(self)  # exactly one of message+signal, value, a2l_measurement
+        if self.min is not None and self.max is not None and not self.min < self.max:
+            raise ValueError(f"plausibility min ({self.min:g}) must be below max ({self.max:g}): "
+                             "no value could pass")
         return self
 
 
@@ -189,11 +192,19 @@ class StateSection(Strict):
 
 
 class RecordSection(Strict):
-    """The daemon's own recording: per-cycle CSV and raw frames, both rotated by size."""
+    """The daemon's own recording (:mod:`railcal.daemon.recorder`, docs/records.md): the cycle record
+    (CSV) and the raw frames, each optional. Files past ``max_bytes`` are moved on (CSV, python-can
+    logs) or closed (MF4 segments)."""
 
-    cycles_csv: Path | None = Field(None, description="per-engine-cycle records (CSV)")
-    frames: Path | None = Field(None, description="raw frames; format by suffix: .blf .asc .log")
-    max_bytes: int = Field(50 * 1024 * 1024, ge=4096, description="rotate a file when it exceeds this size")
+    cycles_csv: Path | None = Field(None, description="the cycle record, one row per engine cycle (always CSV, "
+                                    "continued across restarts, moved to NAME.N.csv past max_bytes)")
+    frames: Path | None = Field(None, description="raw frames, format by suffix: .blf .asc .log .csv (python-can's "
+                                "size-rotating logger) or .mf4 (needs the 'mdf' extra; written as closed segments "
+                                "<stem>_<UTC start>_<n>.mf4 of segment_s each)")
+    max_bytes: int = Field(50 * 1024 * 1024, ge=4096, description="rotate a file (or close an MF4 segment) past this size")
+    segment_s: float | None = Field(None, ge=0.5, le=3600, description=".mf4 frames only: close a segment after this "
+                                    "many seconds of frames (or as long without a frame), default 10 s "
+                                    "(railcal.daemon.recorder.MF4_SEGMENT_S); a kill -9 loses at most the open one")
 
 
 class LogSection(Strict):
@@ -230,7 +241,13 @@ class DaemonConfig(Strict):
         if missing:
             raise ValueError(f"required input(s) missing: {missing}")
         for name, spec in v.items():
-            dim = INPUTS[name][0]
+            dim, _, (lo, hi), _ = INPUTS[name]
+            if (spec.min is None) != (spec.max is None):  # one bound given: it must leave room below/above the other
+                lo, hi = spec.min if spec.min is not None else lo, spec.max if spec.max is not None else hi
+                if not lo < hi:
+                    given, other = ("min", "max") if spec.min is not None else ("max", "min")
+                    raise ValueError(f"{name}.{given}: {getattr(spec, given):g} (SI) leaves no plausible value "
+                                     f"against the default {other} {hi if other == 'max' else lo:g}; give {other} too")
             if spec.quantity is not None and name != "exhaust_o2":
                 raise ValueError(f"{name}: 'quantity' only applies to exhaust_o2")
             if spec.unit is not None:
