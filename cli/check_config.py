@@ -7,17 +7,22 @@ from typing import Annotated
 
 import typer
 
-from railcal.cli.common import JsonFile, JsonFlag, boundary, console, load_daemon_config, print_json, save_json
+from railcal.cli.common import (JsonFile, JsonFlag, boundary, console, load_daemon_config, print_json, railcal_version,
+                                save_json)
 from railcal.daemon.preflight import preflight
+from railcal.tomltext import dumps as toml_text
 
 
 @boundary
 def command(
     config: Annotated[Path, typer.Argument(help="daemon configuration (TOML)")],
+    show: Annotated[bool, typer.Option("--show", help="print the effective configuration, every default filled in "
+                                       "(TOML; with --json as the 'effective' object of the JSON document)")] = False,
     json_flag: JsonFlag = False,
     json_file: JsonFile = None,
 ) -> None:
-    """Exit 0 if the file, the DBC files and every signal mapping are valid; 2 with the reasons if not."""
+    """Exit 0 if the file, the DBC files, every signal mapping and the gains (criterion 54') are valid;
+    2 with the reasons if not. Warnings (exit 0) on stderr."""
     cfg = load_daemon_config(config)
     pre = preflight(cfg, base_dir=config.parent, source=str(config))
     for w in pre.warnings:
@@ -41,7 +46,10 @@ def command(
     result = {"config": str(config), "valid": True, "dbc": [str(p) for p, _ in codec.dbcs.files],
               "inputs": inputs, "kernel_filters": codec.kernel_filters(),
               "route": route.kind, "theta_target": route.target,
-              "sends": sorted(f"0x{i:X}" for i, _ in pre.sent_ids())}
+              "sends": sorted(f"0x{i:X}" for i, _ in pre.sent_ids()), "criterion": pre.criterion,
+              "warnings": pre.warnings}
+    if show:
+        result["effective"] = cfg.model_dump(mode="json")
     if pre.a2l is not None:
         ids = pre.a2l.can
         result["xcp"] = {"a2l": pre.a2l.path, "can_id_master": f"0x{ids.master_id:X}",
@@ -49,6 +57,11 @@ def command(
     save_json(json_file, result)
     if json_flag:
         print_json(result)
+        return
+    if show:
+        typer.echo(f"# effective configuration of {config} (every default filled in; railcal {railcal_version()})\n"
+                   f"# a key shown as 'not set' is left out: its description says what is used instead\n")
+        typer.echo(toml_text(result["effective"]), nl=False)
         return
     console.print(f"[green]OK[/] {config}: {len(codec.channels)} mapped inputs, {len(codec.fixed)} fixed, "
                   f"{len(result['kernel_filters'])} kernel filters, sends {', '.join(result['sends'])}")
@@ -62,3 +75,11 @@ def command(
         else:
             console.print(f"  {name:18s} {info['message']}.{info['signal']} ({info['id']}) "
                           f"x{info['to_si'][0]:g}{info['to_si'][1]:+g} timeout {info['timeout_ms']:g} ms")
+    crit = pre.criterion
+    if crit is None:
+        console.print("  criterion (54')    gains 'auto': designed per cell at run time")
+    elif crit["points_checked"]:
+        console.print(f"  criterion (54')    {'holds' if crit['holds'] else 'VIOLATED (allowed)'} at "
+                      f"{crit['points_checked']} operating points, worst max rho {crit['worst_max_rho'] or float('inf'):.4f} "
+                      f"(margin {crit['worst_margin']:+.4f}) at {crit['worst_point']['speed_rpm']:g} rpm, "
+                      f"{crit['worst_point']['fuel_mg']:.3g} mg")
