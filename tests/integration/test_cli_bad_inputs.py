@@ -40,8 +40,27 @@ GEN = "{gen}"
 CHAN = "{chan}"
 """Placeholder for a virtual-bus channel of the case's own."""
 
+BASE_CONFIG = BAD / "valid-base.toml"
+"""The valid configuration each ``ONE_KEY`` file changes in one place (check-config passes it)."""
+ONE_KEY = {  # file -> (the valid text it replaces, what the error line must say)
+    "fd-yes.toml": ("fd = false", "bus.fd: must be true or false (a TOML boolean), got 'yes'"),
+    "relative-yes.toml": ('signal = "IntakePressure" }', "inputs.intake_pressure.relative: must be true or false"),
+    "plausibility-min-above-max.toml": ('signal = "IntakeTemp" }',
+                                        "inputs.intake_temp: plausibility min (400) must be below max (300)"),
+    "plausibility-min-equals-max.toml": ('signal = "EngineSpeed" }',
+                                         "inputs.engine_speed: plausibility min (1200) must be below max (1200)"),
+    "plausibility-min-above-default-max.toml": ('signal = "EngineSpeed" }',
+                                                "engine_speed.min: 7000 (SI) leaves no plausible value against the "
+                                                "default max 6000"),
+    "theta-bounds-equal.toml": ("theta_min = 0.8\ntheta_max = 1.25", "learning: theta_min (1) must be below theta_max (1)"),
+    "cells-too-many.toml": ("speed_edges_rpm = [1500.0]\nfuel_edges_mg = [30.0]", "cells: 21 x 21 = 441 cells: at most 256"),
+    "gains-outside-criterion.toml": ("gains = [-1.2, -1.2]", "learning.gains: (-20, 0) with lead 1 violate criterion (54')"),
+}
+PREFLIGHT_ONLY = {"gains-outside-criterion.toml"}
+"""Refused by railcal.daemon.preflight (check-config, run), not by the schema every config command loads."""
+
 CONFIGS = ["latin1.toml", "directory.toml", "empty.toml", "deep-array.toml", "syntax.toml", "data-ids-scalar.toml",
-           "missing.toml", f"{GEN}/data-id-range.toml"]
+           "missing.toml", f"{GEN}/data-id-range.toml", *(f for f in ONE_KEY if f not in PREFLIGHT_ONLY)]
 SCENARIOS = ["latin1.toml", "directory.toml", "empty.toml", "deep-array.toml", "syntax.toml", "missing.toml",
              f"{GEN}/seed-negative.toml"]
 LOGS = ["empty.blf", "corrupt.blf", "garbage.blf", "garbage.asc", "garbage.csv", "directory.toml", "missing.blf",
@@ -70,6 +89,9 @@ def cases() -> list[tuple[str, list[str], int]]:
                              "--duration", "0.1"])
         add(f"record:{f}", ["record", "--config", cfg, "--csv", "out/c.csv", "--log", "out/f.blf", "--duration", "0.1"])
         add(f"replay-config:{f}", ["replay", str(GOOD_LOG), "--config", cfg, "--csv", "out/r.csv"])
+    for f in sorted(PREFLIGHT_ONLY):
+        add(f"check-config:{f}", ["check-config", _bad(f)])
+        add(f"run:{f}", ["run", "--config", _bad(f)])
     for f in SCENARIOS + ["no-such-shipped-scenario"]:
         scn = _bad(f) if f != "no-such-shipped-scenario" else f
         add(f"simulate:{f}", ["simulate", "-s", scn, "--csv", "out/s.csv", "--json-file", "out/s.json"])
@@ -191,6 +213,8 @@ def test_bad_input_in_process(cid, argv, expected, derived, tmp_path, monkeypatc
 
 SUBPROCESS_SAMPLE = [
     "check-config:latin1.toml", "check-config:directory.toml", "check-config:deep-array.toml",
+    "check-config:fd-yes.toml", "check-config:gains-outside-criterion.toml", "run:gains-outside-criterion.toml",
+    "check-config:cells-too-many.toml", "run:theta-bounds-equal.toml",
     f"check-config:{GEN}/data-id-range.toml", "simulate:directory.toml", f"simulate:{GEN}/seed-negative.toml",
     "simulate:--cycles 1e20", "simulate:--csv out/none/x.csv", "replay:corrupt.blf", "replay:empty.blf",
     "replay:truncated.blf", "identify-sensor:latin1.csv", "plot:garbage.csv", "demo:--route nope",
@@ -208,6 +232,36 @@ def test_bad_input_as_a_real_process(cid, derived, tmp_path):
     _check(cid, r.returncode, expected, r.stdout, r.stderr)
     if expected == 2:
         assert sorted(os.listdir(tmp_path / "out")) == []
+
+
+def test_the_one_key_files_are_the_valid_base_with_one_change():
+    """Each refusal is for its one change: the base passes check-config, and each file is the base with
+    one valid text replaced (a header comment aside)."""
+    base = BASE_CONFIG.read_text()
+    r = CliRunner().invoke(app, ["check-config", str(BASE_CONFIG)])
+    assert r.exit_code == 0, r.stderr
+    for name, (good, _) in ONE_KEY.items():
+        text = (BAD / name).read_text()
+        body = "\n".join(ln for ln in text.splitlines() if not ln.startswith("#")) + "\n"
+        assert body != base and base.count(good) == 1, name
+        head, _, tail = base.partition(good)
+        assert body.startswith(head) and body.endswith(tail), f"{name}: changes more than {good!r}"
+
+
+@pytest.mark.parametrize("name", sorted(ONE_KEY))
+def test_each_refusal_is_one_line_naming_the_key(name, tmp_path, monkeypatch):
+    """check-config (in-process) and run (a real process) refuse with exit 2 and one error line naming the key."""
+    monkeypatch.chdir(tmp_path)
+    _, words = ONE_KEY[name]
+    r = CliRunner().invoke(app, ["check-config", str(BAD / name)])
+    errors = [ln for ln in r.stderr.splitlines() if ln.startswith("error:")]
+    assert r.exit_code == 2 and len(errors) == 1, r.stderr
+    assert errors[0].startswith(f"error: {BAD / name}: ") and words in errors[0], errors[0]
+    p = subprocess.run([str(RAILCAL), "run", "--config", str(BAD / name)], capture_output=True, text=True,
+                       cwd=tmp_path, env=subprocess_env(), timeout=300)
+    assert p.returncode == 2 and "Traceback" not in p.stderr, p.stderr
+    assert [ln for ln in p.stderr.splitlines() if ln.startswith("error:")] and words in p.stderr, p.stderr
+    assert not (BAD / "state").exists()  # refused before the daemon created anything
 
 
 def test_truncated_log_replays_what_it_holds(derived, tmp_path):
