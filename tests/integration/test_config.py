@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import os
 import re
 import subprocess
 from pathlib import Path
@@ -247,3 +248,223 @@ def test_j1939_on_the_second_input_of_a_message_is_validated(tmp_path):
     path = write(tmp_path, "j1939_second", set_in_section(BASE, "inputs.engine_speed", "j1939 = true"))
     with pytest.raises(ConfigError, match=r"inputs\.engine_speed\.j1939"):
         resolve(path)
+
+
+# -- issue 15: what run cannot use is refused by the schema, naming the key -----------------------------------
+
+def _bool_keys(model: type, prefix: str = "") -> list[tuple[str, type]]:
+    """Every boolean key of a section model (and of its sub-sections), dotted, with its section model."""
+    from typing import get_args
+
+    from pydantic import BaseModel
+
+    from railcal.settings import _plain_types
+
+    out = []
+    for name, f in model.model_fields.items():
+        kinds = _plain_types(f.annotation)
+        if bool in kinds:
+            out.append((prefix + name, model))
+        for sub in kinds | set(get_args(f.annotation)):
+            if isinstance(sub, type) and issubclass(sub, BaseModel):
+                out.extend(_bool_keys(sub, f"{prefix}{name}."))
+    return out
+
+
+def test_every_boolean_key_refuses_a_string():
+    """pydantic's lax mode would read "yes"/"off"/1 as booleans: every boolean key of the daemon's
+    configuration and of a scenario refuses them, naming the key (found by walking the models)."""
+    from railcal.scenario import Scenario
+
+    keys = _bool_keys(DaemonConfig) + _bool_keys(Scenario)
+    names = {k for k, _ in keys}
+    assert {"bus.fd", "bus.kernel_filters", "learning.overrun_adaptation", "learning.allow_outside_criterion",
+            "output.e2e", "learning.diagnostic"} <= names, names
+    for dotted, model in keys:
+        field = dotted.rsplit(".", 1)[-1]
+        for bad in ("yes", "off", 1, "true"):
+            with pytest.raises(Exception) as exc:
+                model.model_validate({field: bad})
+            assert f"{field}\n  Value error, must be true or false (a TOML boolean), got {bad!r}" in str(exc.value), \
+                (dotted, bad, str(exc.value))
+
+
+@pytest.mark.parametrize("line, words", [
+    ('fd = "yes"', "bus.fd: must be true or false (a TOML boolean), got 'yes'"),
+    ("fd = 1", "bus.fd: must be true or false (a TOML boolean), got 1"),
+    ("bitrate = true", "bus.bitrate: must be a number, got the boolean true"),
+])
+def test_strict_booleans_in_a_file(tmp_path, line, words):
+    path = write(tmp_path, "b", set_in_section(replace(BASE, "bitrate = 500000", ""), "bus", line))
+    with pytest.raises(ConfigError) as exc:
+        load_config(path)
+    assert f"{path}: {words}" in str(exc.value)
+
+
+def test_plausibility_bounds_must_leave_room(tmp_path):
+    ok = write(tmp_path, "ok", set_in_section(BASE, "inputs.intake_temp", "min = 250.0\nmax = 400.0"))
+    assert load_config(ok).inputs["intake_temp"].max == 400.0
+    for lines, words in [("min = 400.0\nmax = 300.0", "inputs.intake_temp: plausibility min (400) must be below max (300)"),
+                         ("min = 300.0\nmax = 300.0", "inputs.intake_temp: plausibility min (300) must be below max (300)"),
+                         ("max = 200.0", "intake_temp.max: 200 (SI) leaves no plausible value against the default min 230"),
+                         ("min = 500.0", "intake_temp.min: 500 (SI) leaves no plausible value against the default max 430")]:
+        path = write(tmp_path, "bad", set_in_section(BASE, "inputs.intake_temp", lines))
+        with pytest.raises(ConfigError) as exc:
+            load_config(path)
+        assert words in str(exc.value), str(exc.value)
+
+
+def test_theta_bounds_must_differ(tmp_path):
+    path = write(tmp_path, "t", replace(replace(BASE, "theta_min = 0.8", "theta_min = 1.0"), "theta_max = 1.25",
+                                        "theta_max = 1.0"))
+    with pytest.raises(ConfigError, match=r"learning: theta_min \(1\) must be below theta_max \(1\)"):
+        load_config(path)
+
+
+def test_the_cell_grid_is_bounded(tmp_path):
+    from railcal.settings import MAX_CELLS, CellsSection
+
+    assert CellsSection(speed_edges_rpm=[1000.0 + i for i in range(15)],
+                        fuel_edges_mg=[1.0 + i for i in range(15)]).count == MAX_CELLS == 256
+    with pytest.raises(Exception, match="16 x 17 = 272 cells: at most 256"):
+        CellsSection(speed_edges_rpm=[1000.0 + i for i in range(15)], fuel_edges_mg=[1.0 + i for i in range(16)])
+    # a 50 MB grid is refused by its edge count (and quickly), in the file as in the model
+    edges = ", ".join(f"{1000 + i * 0.01:.2f}" for i in range(300_000))
+    path = write(tmp_path, "huge", BASE + f"\n[cells]\nspeed_edges_rpm = [{edges}]\n")
+    assert path.stat().st_size > 2_000_000
+    with pytest.raises(ConfigError, match=r"cells.speed_edges_rpm: 300000 edges: at most 255"):
+        load_config(path)
+
+
+def test_record_section_documents_mf4_segments():
+    from railcal.config import RecordSection
+    from railcal.daemon.recorder import MF4_SEGMENT_S
+
+    f = RecordSection.model_fields
+    assert ".mf4" in f["frames"].description and "segment_s" in f["frames"].description
+    assert f"default {MF4_SEGMENT_S:g} s" in f["segment_s"].description
+    assert RecordSection(segment_s=2.0).segment_s == 2.0
+    with pytest.raises(Exception, match="segment_s"):
+        RecordSection(segment_s=0.0)
+
+
+# -- reading TOML: every failure is a ConfigError naming the file ---------------------------------------
+
+BAD_DIR = BENCH_TOML.parents[1] / "tests" / "data" / "bad"
+
+
+@pytest.mark.parametrize("name, words", [
+    ("latin1.toml", "not UTF-8 text (byte 0xe9"),
+    ("directory.toml", "is a directory, not a TOML file"),
+    ("deep-array.toml", "nested too deeply to read"),
+    ("syntax.toml", "TOML syntax error"),
+    ("missing.toml", "file not found"),
+])
+def test_the_toml_loader_names_file_and_reason(name, words):
+    """railcal.settings.load_toml_model itself (the daemon, scenarios and every command use it)."""
+    from railcal.scenario import Scenario
+    from railcal.settings import load_toml_model
+
+    path = BAD_DIR / name
+    for model in (DaemonConfig, Scenario):
+        with pytest.raises(ConfigError) as exc:
+            load_toml_model(model, path)
+        assert str(exc.value).startswith(f"{path}: ") and words in str(exc.value), str(exc.value)
+        assert "\n" not in str(exc.value)
+
+
+def test_an_unreadable_file_is_a_config_error(tmp_path):
+    from railcal.settings import read_toml
+
+    candidates = []
+    if os.geteuid() != 0:
+        p = tmp_path / "secret.toml"
+        p.write_text("[bus]\n")
+        p.chmod(0)
+        candidates.append(p)
+    if Path("/proc/sys/vm/compact_memory").exists():  # write-only even for root
+        candidates.append(Path("/proc/sys/vm/compact_memory"))
+    if not candidates:
+        pytest.skip("no unreadable file available")
+    for p in candidates:
+        with pytest.raises(ConfigError, match=rf"^{re.escape(str(p))}: permission denied"):
+            read_toml(p)
+        r = CliRunner().invoke(app, ["check-config", str(p)])  # typer's own readability check, or ours
+        assert r.exit_code == 2 and ("readable" in r.stderr or "permission denied" in r.stderr), r.stderr
+        assert "Traceback" not in r.output
+
+
+def test_a_negative_scenario_seed_is_refused_by_the_model(tmp_path):
+    from importlib import resources
+
+    from railcal.scenario import load_scenario as load
+
+    text = (resources.files("railcal.scenarios") / "paper-case1.toml").read_text()
+    p = tmp_path / "s.toml"
+    p.write_text(re.sub(r"(?m)^seed\s*=.*$", "", text).replace("name =", "seed = -1\nname =", 1))
+    with pytest.raises(ConfigError, match=r"s.toml: seed: Input should be greater than or equal to 0"):
+        load(p)
+
+
+# -- check-config --show ------------------------------------------------------------------------------------
+
+SHIPPED_CONFIGS = [BENCH_TOML, BENCH_TOML.parents[1] / "tests" / "data" / "demo-case1.toml",
+                   BAD_DIR / "valid-base.toml"]
+
+
+@pytest.mark.parametrize("path", SHIPPED_CONFIGS, ids=lambda p: p.name)
+def test_shipped_configs_pass_and_show_their_effective_configuration(path, tmp_path):
+    import json
+    import tomllib
+
+    r = CliRunner().invoke(app, ["check-config", str(path)])
+    assert r.exit_code == 0, r.stderr
+    assert "criterion (54')    holds at" in r.stdout
+    assert all(ln.startswith("warning: ") for ln in r.stderr.splitlines()), r.stderr
+    shown = CliRunner().invoke(app, ["check-config", str(path), "--show"])
+    assert shown.exit_code == 0, shown.stderr
+    effective = tomllib.loads(shown.stdout)
+    cfg = load_config(path)
+    again = DaemonConfig.model_validate(effective)
+    assert again == cfg  # the same configuration ...
+    assert again.model_dump(mode="json") == cfg.model_dump(mode="json")
+    for section in ("bus", "output", "learning", "guard", "model", "engine", "record", "state", "log", "cycle"):
+        assert f"\n[{section}]\n" in shown.stdout  # ... with every section and default written out
+    assert "theta_period_ms = " in shown.stdout and "allow_outside_criterion = false" in shown.stdout
+    assert "# cycles_csv: not set" in shown.stdout
+    # the shown text is itself a configuration check-config passes (relative paths resolved alike)
+    copy = path.parent / f".shown-{os.getpid()}.toml" if path.parent == BAD_DIR else tmp_path / "shown.toml"
+    try:
+        copy.write_text(shown.stdout)
+        assert CliRunner().invoke(app, ["check-config", str(copy)]).exit_code == 0
+    finally:
+        copy.unlink(missing_ok=True)
+    j = CliRunner().invoke(app, ["check-config", str(path), "--show", "--json"])
+    assert j.exit_code == 0, j.stderr
+    doc = json.loads(j.stdout)
+    assert doc["effective"] == cfg.model_dump(mode="json") and doc["valid"] is True
+    assert doc["criterion"]["holds"] is True and doc["criterion"]["points_checked"] >= 9
+    plain = json.loads(CliRunner().invoke(app, ["check-config", str(path), "--json"]).stdout)
+    assert "effective" not in plain
+
+
+def test_show_as_a_real_process(tmp_path):
+    import tomllib
+
+    p = subprocess.run(["railcal", "check-config", str(BENCH_TOML), "--show"], capture_output=True, text=True,
+                       timeout=120, env=subprocess_env())
+    assert p.returncode == 0, p.stderr
+    assert DaemonConfig.model_validate(tomllib.loads(p.stdout)) == load_config(BENCH_TOML)
+    assert "warning:" in p.stderr and "6.4 L V8" in p.stderr  # the default-engine warning stays on stderr
+
+
+def test_toml_text_round_trips_awkward_values():
+    import tomllib
+
+    from railcal.tomltext import dumps
+
+    doc = {"a": 1, "b": -0.5, "c": "q\"uote\\ \u00e9\n", "d": [1.5, 2.0], "e": None, "f": True, "g": {},
+           "h": {"x y": {"k": 1}, "z": [{"p": 1, "q": None}]}, "i": float("inf")}
+    back = tomllib.loads(dumps(doc))
+    assert back == {"a": 1, "b": -0.5, "c": "q\"uote\\ \u00e9\n", "d": [1.5, 2.0], "f": True, "g": {},
+                    "h": {"x y": {"k": 1}, "z": [{"p": 1}]}, "i": float("inf")}
