@@ -214,8 +214,9 @@ class GuardSection(Strict):
 
 MAX_CELLS = 256
 """Largest cell grid, (speed edges + 1) x (fuel edges + 1): the bench frame's 8-bit ``RC_Theta.Cell``
-numbers 0..255, and the learned state stays small (at most 256 x cycles_per_iteration (<= 1000)
-pattern values, about 6 MB of JSON per state generation at the largest, 60 kB at N = 10)."""
+numbers 0..255, and the learned state stays small: at most 256 x cycles_per_iteration (<= 1000)
+pattern values, one state generation (railcal.daemon.state.encode_state) 6.5 MB at the largest,
+75 kB at N = 10."""
 
 
 class CellsSection(Strict):
@@ -225,7 +226,7 @@ class CellsSection(Strict):
     """
 
     speed_edges_rpm: list[float] = Field([], description="speed band edges, rpm; cells = (speed edges + 1) x "
-                                         "(fuel edges + 1) <= 256")
+                                         "(fuel edges + 1) <= 256 (a state generation <= 6.5 MB)")
     fuel_edges_mg: list[float] = Field([], description="desired-fuel band edges, mg per cylinder per cycle")
 
     @field_validator("speed_edges_rpm", "fuel_edges_mg")

@@ -87,6 +87,9 @@ def preflight(cfg: DaemonConfig, base_dir: Path | None = None, source: str | Non
         (crit_warnings if lc.allow_outside_criterion else errors).append(crit.violation_text(lc.allow_outside_criterion))
     elif crit is not None and crit.near_edge:
         crit_warnings.append(crit.edge_text())
+    elif crit is not None and not crit.points:
+        crit_warnings.append(f"learning.gains: criterion (54') not checked: none of the {crit.skipped} operating points "
+                             "per cell is one where the O2 model is valid and learning can run (fixed MAP too low?)")
     a2l, xcp_inputs = None, {}
     if out.xcp is not None and (out.route == "xcp" or any(s.a2l_measurement for s in cfg.inputs.values())):
         from railcal.xcp.settings import check_xcp_config, load_a2l

@@ -162,3 +162,15 @@ def test_check_points_follow_cells_and_plausibility(tmp_path):
     from railcal.daemon.preflight import criterion_check
 
     assert criterion_check(narrow).holds
+
+
+def test_no_checkable_point_is_a_warning(tmp_path):
+    """A fixed MAP at which every fuel of the plausible range is richer than guard.lambda_min: nothing to check."""
+    cfg = bench(tmp_path)
+    inputs = dict(cfg.inputs)
+    inputs["intake_pressure"] = inputs["intake_pressure"].model_copy(update={"message": None, "signal": None,
+                                                                              "value": 3.1e4, "unit": "Pa"})
+    inputs["fuel_desired"] = inputs["fuel_desired"].model_copy(update={"min": 100e-6})
+    pre = preflight(cfg.model_copy(update={"inputs": inputs}), BENCH_TOML.parent)
+    assert pre.criterion["points_checked"] == 0 and pre.criterion["points_skipped"] == 9
+    assert any("criterion (54') not checked: none of the 9 operating points" in w for w in pre.warnings), pre.warnings
