@@ -296,7 +296,11 @@ def criterion_check(cfg: DaemonConfig, fixed: dict[str, float] | None = None) ->
     points, skipped = check_points(cfg, fixed or {})
     results = []
     for p, m in points:
-        c = coefficients(m, p.fuel_mg * 1e-6, lc.closure, cfg.engine.exhaust_events_per_step)
+        try:
+            c = coefficients(m, p.fuel_mg * 1e-6, lc.closure, cfg.engine.exhaust_events_per_step)
+        except ModelInputError:  # outside the model's validity (eqs 10-16): the learner freezes there too
+            skipped += 1
+            continue
         pole = math.exp(-(120.0 / p.speed_rpm) / mdl.sensor_lag_s) if mdl.sensor_lag_s > 0 else 0.0
         sensor = SensorDynamics(mdl.sensor_delay_cycles, pole) if (mdl.sensor_delay_cycles or pole) else None
         gamma = p.fuel_mg * 1e-6
