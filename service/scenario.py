@@ -112,7 +112,7 @@ class Scenario(Strict):
     name: str
     description: str = ""
     cycles: int = Field(1500, ge=1, le=10_000_000)
-    seed: int = Field(1, ge=0, lt=2**63, description="noise generator seed (numpy: a non-negative integer)")
+    seed: int = Field(1, ge=0)
     activation_cycle: int = Field(110, ge=0, description="first engine cycle with learning")
     engine: EngineSection = EngineSection()
     points: list[OperatingPoint] = Field(min_length=1)

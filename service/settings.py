@@ -150,8 +150,9 @@ class LearningSection(Strict):
         "[0.85, 1.20]; paper case 2's sensor bias heads to 0.73), or x for [1 - x, 1 + x]")
     diagnostic_debounce_cycles: int = Field(20, ge=1)
     allow_outside_criterion: bool = Field(
-        False, description="let check-config and the daemon accept fixed gains that violate criterion (54') at the "
-        "checked operating points (railcal.daemon.preflight.criterion_check); default: refused")
+        False, description="accept fixed gains that violate criterion (54') where learning can run (3 x 3 operating "
+        "points per cell, railcal.daemon.preflight.check_points): a warning instead of exit 2 in check-config and "
+        "at the daemon's start")
 
     @field_validator("gains")
     @classmethod
@@ -222,12 +223,12 @@ pattern values, one state generation (railcal.daemon.state.encode_state) 6.5 MB 
 class CellsSection(Strict):
     """Operating-point cells, each with its own learned theta (one cell by default).
 
-    At most :data:`MAX_CELLS` (256) cells: e.g. 15 speed edges x 15 fuel edges.
+    At most :data:`MAX_CELLS` (256) cells, (speed edges + 1) x (fuel edges + 1), e.g. 15 x 15 edges;
+    a state generation then stays below 6.5 MB.
     """
 
-    speed_edges_rpm: list[float] = Field([], description="speed band edges, rpm; cells = (speed edges + 1) x "
-                                         "(fuel edges + 1) <= 256 (a state generation <= 6.5 MB)")
-    fuel_edges_mg: list[float] = Field([], description="desired-fuel band edges, mg per cylinder per cycle")
+    speed_edges_rpm: list[float] = []
+    fuel_edges_mg: list[float] = []
 
     @field_validator("speed_edges_rpm", "fuel_edges_mg")
     @classmethod
