@@ -58,6 +58,8 @@ class InputChain:
         self.learning_cycles = 0
         self.freeze_counts: dict[str, int] = {}
         self.last_result: CycleResult | None = None
+        self.last_sample: CycleSample | None = None
+        """the last closed cycle (what a live view shows beside the learner's result)"""
         self.applied_ref = True
         """the echo's cycle reference is meaningful (False: the route carries none to the ECU)"""
         self.applied: AppliedTracker | None = None
@@ -117,6 +119,7 @@ class InputChain:
 
     def _cycle(self, sample: CycleSample) -> None:
         self.cycles += 1
+        self.last_sample = sample
         res = None
         if self.learner is not None:
             if self.applied is not None:
