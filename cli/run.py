@@ -29,7 +29,7 @@ def command(
     if state_dir:
         cfg.state = cfg.state.model_copy(update={"directory": state_dir})
     logs.setup(cfg.log.level, cfg.log.format)
-    daemon = Daemon(cfg, base_dir=config.parent)
+    daemon = Daemon(cfg, base_dir=config.parent, source=str(config))
 
     def _stop(signum, _frame):
         # a stop is always bounded: if the process has not finished 20 s later, every thread's

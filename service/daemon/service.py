@@ -93,15 +93,17 @@ class Daemon:
     :param base_dir: where relative DBC paths are resolved (the config file's directory).
     :param bus_factory: builds the python-can bus (tests and the demo pass a virtual bus).
     :param on_cycle: called with each :class:`CycleResult` and its sample (recording, display).
+    :param source: the configuration file's name, for the start-up refusals (``FILE: key: reason``).
     """
 
     def __init__(self, cfg: DaemonConfig, base_dir: Path | None = None,
                  bus_factory: Callable[..., can.BusABC] | None = None,
                  on_cycle: Callable[[CycleResult, CycleSample], None] | None = None,
-                 notifier: Notifier | None = None, route: OutputRoute | None = None) -> None:
+                 notifier: Notifier | None = None, route: OutputRoute | None = None,
+                 source: str | None = None) -> None:
         self.cfg = cfg
         lc = cfg.learning
-        pre = preflight(cfg, base_dir)  # exactly what check-config runs: refuse what cannot work
+        pre = preflight(cfg, base_dir, source)  # exactly what check-config runs: refuse what cannot work
         for w in pre.warnings:
             log.warning("configuration", extra={"warning": w})
         self._pre = pre
