@@ -41,7 +41,7 @@ from cantools.database.can import Message
 from railcal.codec.dbcload import J1939_NULL_ADDRESS, DbcSet, j1939_match
 from railcal.codec.e2e import (Crc8E2EP1, E2EChecker, E2ECounts, E2ESMState, E2EStateMachine, E2EStatus,
                                layout_from_message)
-from railcal.codec.units import Linear, to_si
+from railcal.codec.units import DIESEL_DENSITY_15C_KG_M3, Linear, to_si
 from railcal.config import INPUTS, DaemonConfig, InputSpec
 from railcal.errors import ConfigError
 from railcal.numerics.constants import M_EXHAUST, M_O2, AFR_ST, LAMBDA_S
@@ -170,12 +170,15 @@ class InputCodec:
         self.warnings: list[str] = []
         """hints on the mapping that does not stop it from working (logged, and for check-config)"""
         j1939_decs: list[FrameDecoder] = []
+        # a fuel input in a volume unit (mm3/st) becomes a mass with the one fuel density of the
+        # configuration: the injector model's (eq 31), else diesel at 15 degC
+        rho = cfg.injector.fuel_density_kg_m3 if cfg.injector is not None else DIESEL_DENSITY_15C_KG_M3
         for name, spec in cfg.inputs.items():
             dim, _, (lo, hi), rate = INPUTS[name]
             if spec.a2l_measurement is not None:
                 continue  # read over XCP: railcal.xcp.source.XcpSource
             if spec.value is not None:
-                conv = to_si(spec.unit or _si_unit(dim), dim, spec.relative, spec.ambient_pa)
+                conv = to_si(spec.unit or _si_unit(dim), dim, spec.relative, spec.ambient_pa, rho)
                 v = conv(spec.value)
                 if spec.quantity == "lambda":
                     v = Channel(name, "", Linear(1.0), lo, hi, None, 0.0, "lambda").convert(v)
@@ -193,7 +196,7 @@ class InputCodec:
             if name == "exhaust_o2" and spec.quantity == "lambda" and unit in ("", "-"):
                 unit = "-"
             try:
-                conv = to_si(unit, dim, spec.relative, spec.ambient_pa)
+                conv = to_si(unit, dim, spec.relative, spec.ambient_pa, rho)
             except ConfigError as exc:
                 raise ConfigError(f"inputs.{name}.unit: DBC signal {msg.name}.{sig.name}: {exc}") from None
             if spec.j1939 and not msg.is_extended_frame:
