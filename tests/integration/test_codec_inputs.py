@@ -34,7 +34,7 @@ INPUTS_OF = {
     "ECU_Intake": {"intake_pressure", "intake_temp", "intake_o2"},
     "ECU_Exhaust": {"exhaust_pressure", "exhaust_temp"},
     "LAMBDA_Status": {"exhaust_o2", "lambda_state"},
-    "BENCH_Control": {"learn_enable"},
+    "BENCH_Control": {"learn_enable", "reset_learning"},
     "ECU_Injection": {"theta_applied", "theta_source", "theta_applied_ref"},
 }
 STARTUP = 2  # E2E state machine: the first two frames of a message arrive before it is VALID
