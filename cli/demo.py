@@ -5,14 +5,30 @@ from __future__ import annotations
 import tempfile
 from enum import Enum
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated
 
 import typer
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
 from railcal import logs
-from railcal.cli.common import (EXIT_FAIL, MAX_CYCLES, JsonFile, JsonFlag, boundary, check_plot_path, console,
-                                err_console, fail, json_text, load_scenario_arg, print_json, summary_table, parse_cycle_window, LateShare, Fallback)
+from railcal.cli.common import (
+    EXIT_FAIL,
+    MAX_CYCLES,
+    Fallback,
+    JsonFile,
+    JsonFlag,
+    LateShare,
+    boundary,
+    check_plot_path,
+    console,
+    err_console,
+    fail,
+    json_text,
+    load_scenario_arg,
+    parse_cycle_window,
+    print_json,
+    summary_table,
+)
 from railcal.fileio import StagedOutputs
 from railcal.sim.report import fuel_rows, never_as_none
 
@@ -32,7 +48,7 @@ AVAILABLE_ROUTES = (Route.bench, Route.ecu_message, Route.xcp)
 @boundary
 def command(
     scenario: Annotated[str, typer.Option("--scenario", "-s", help="shipped scenario name or TOML file")] = "paper-case1",
-    cycles: Annotated[Optional[int], typer.Option(min=50, max=MAX_CYCLES,
+    cycles: Annotated[int | None, typer.Option(min=50, max=MAX_CYCLES,
                                                   help="engine cycles (default: the scenario's)")] = None,
     speed: Annotated[float, typer.Option(min=0.1, max=50, help="engine time / wall time")] = 10.0,
     route: Annotated[Route, typer.Option(help="output route of theta: the bench frame RC_Theta, an ECU's own "
@@ -41,8 +57,8 @@ def command(
     fallback: Fallback = None,
     json_flag: JsonFlag = False,
     json_file: JsonFile = None,
-    state_dir: Annotated[Optional[Path], typer.Option(help="daemon state directory (default: a temporary one)")] = None,
-    plot: Annotated[Optional[Path], typer.Option(help="write the paper's figures (PNG, or by suffix: .svg, .pdf)")] = None,
+    state_dir: Annotated[Path | None, typer.Option(help="daemon state directory (default: a temporary one)")] = None,
+    plot: Annotated[Path | None, typer.Option(help="write the paper's figures (PNG, or by suffix: .svg, .pdf)")] = None,
     quiet: Annotated[bool, typer.Option("--quiet", "-q")] = False,
 ) -> None:
     """Run paper case 1 (or another scenario) through real CAN frames on a virtual bus.

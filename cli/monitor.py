@@ -4,22 +4,22 @@ from __future__ import annotations
 
 import threading
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated
 
 import typer
 
-from railcal.cli.common import fail, EXIT_FAIL, JsonFile, boundary, console, load_daemon_config, print_json, save_json
+from railcal.cli.common import EXIT_FAIL, JsonFile, boundary, console, fail, load_daemon_config, print_json, save_json
 from railcal.diag import bus_section, open_bus, sigterm_sets
 from railcal.diag.monitor import MonitorState, monitor, render
 
 
 @boundary
 def command(
-    config: Annotated[Optional[Path], typer.Option("--config", "-c", help="daemon configuration (TOML)")] = None,
-    instance: Annotated[Optional[str], typer.Option(help="railcal@INSTANCE: reads /etc/railcal/INSTANCE.toml")] = None,
-    interface: Annotated[Optional[str], typer.Option(help="override bus.interface")] = None,
-    channel: Annotated[Optional[str], typer.Option(help="override bus.channel")] = None,
-    duration: Annotated[Optional[float], typer.Option(min=0.01, help="stop after this many seconds (default: Ctrl-C)")] = None,
+    config: Annotated[Path | None, typer.Option("--config", "-c", help="daemon configuration (TOML)")] = None,
+    instance: Annotated[str | None, typer.Option(help="railcal@INSTANCE: reads /etc/railcal/INSTANCE.toml")] = None,
+    interface: Annotated[str | None, typer.Option(help="override bus.interface")] = None,
+    channel: Annotated[str | None, typer.Option(help="override bus.channel")] = None,
+    duration: Annotated[float | None, typer.Option(min=0.01, help="stop after this many seconds (default: Ctrl-C)")] = None,
     json_flag: Annotated[bool, typer.Option("--json", help="no live view: print the final snapshot as JSON on stdout")] = False,
     json_file: JsonFile = None,
     refresh: Annotated[float, typer.Option(min=0.05, help="refresh period of the live view, s")] = 0.25,

@@ -7,13 +7,22 @@ from __future__ import annotations
 
 import threading
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated
 
 import numpy as np
 import typer
 
-from railcal.cli.common import (JsonFile, JsonFlag, boundary, check_plot_path, err_console, json_text, print_json, reading,
-                                save_json)
+from railcal.cli.common import (
+    JsonFile,
+    JsonFlag,
+    boundary,
+    check_plot_path,
+    err_console,
+    json_text,
+    print_json,
+    reading,
+    save_json,
+)
 from railcal.diag.replay import load_run_csv
 from railcal.fileio import StagedOutputs
 from railcal.sim.plot import follow as follow_record
@@ -35,7 +44,7 @@ def command(
                                                  "ecu-sim or the daemon's [record] cycles_csv")],
     output: Annotated[Path, typer.Option("--output", "-o", help="image to write: PNG, or by suffix .svg, .pdf, ... "
                                                                 "(no suffix: PNG under exactly that name)")],
-    title: Annotated[Optional[str], typer.Option(help="figure title (default: the CSV's name)")] = None,
+    title: Annotated[str | None, typer.Option(help="figure title (default: the CSV's name)")] = None,
     json_flag: JsonFlag = False,
     json_file: JsonFile = None,
     follow: Annotated[bool, typer.Option("--follow", "-f", help="redraw while the record grows, until Ctrl-C "

@@ -3,12 +3,23 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated
 
 import typer
 
-from railcal.cli.common import (MAX_CYCLES, JsonFile, JsonFlag, boundary, check_plot_path, console, json_text,
-                                load_scenario_arg, parse_gains, print_json, summary_table)
+from railcal.cli.common import (
+    MAX_CYCLES,
+    JsonFile,
+    JsonFlag,
+    boundary,
+    check_plot_path,
+    console,
+    json_text,
+    load_scenario_arg,
+    parse_gains,
+    print_json,
+    summary_table,
+)
 from railcal.fileio import StagedOutputs
 from railcal.sim.offline import summarise
 from railcal.sim.report import apply_overrides, cycles_text, fuel_rows, never_as_none
@@ -17,20 +28,20 @@ from railcal.sim.report import apply_overrides, cycles_text, fuel_rows, never_as
 @boundary
 def command(
     scenario: Annotated[str, typer.Option("--scenario", "-s", help="shipped scenario name or TOML file")] = "paper-case1",
-    cycles: Annotated[Optional[int], typer.Option(min=1, max=MAX_CYCLES, help="engine cycles (default: the scenario's)")] = None,
-    gains: Annotated[Optional[str], typer.Option(help="'L,K' learning and compensation gains, or 'auto'")] = None,
-    lead: Annotated[Optional[int], typer.Option(min=1, help="error lead in cycles (default: the scenario's)")] = None,
-    o2_noise: Annotated[Optional[float], typer.Option(min=0, max=0.05, help="lambda-sensor noise sigma (O2 mass fraction)")] = None,
-    diagnostic: Annotated[Optional[bool], typer.Option("--diagnostic/--no-diagnostic",
+    cycles: Annotated[int | None, typer.Option(min=1, max=MAX_CYCLES, help="engine cycles (default: the scenario's)")] = None,
+    gains: Annotated[str | None, typer.Option(help="'L,K' learning and compensation gains, or 'auto'")] = None,
+    lead: Annotated[int | None, typer.Option(min=1, help="error lead in cycles (default: the scenario's)")] = None,
+    o2_noise: Annotated[float | None, typer.Option(min=0, max=0.05, help="lambda-sensor noise sigma (O2 mass fraction)")] = None,
+    diagnostic: Annotated[bool | None, typer.Option("--diagnostic/--no-diagnostic",
                                                       help="implausible-correction diagnostic on/off")] = None,
-    overrun: Annotated[Optional[bool], typer.Option("--overrun-adaptation/--no-overrun-adaptation",
+    overrun: Annotated[bool | None, typer.Option("--overrun-adaptation/--no-overrun-adaptation",
                                                    help="O2 sensor offset learning in fuel cut-off on/off")] = None,
-    ensemble: Annotated[Optional[int], typer.Option(min=0, max=10_000, help="noise seeds averaged for the ensemble "
+    ensemble: Annotated[int | None, typer.Option(min=0, max=10_000, help="noise seeds averaged for the ensemble "
                                                     "figures (0 = off; default 100 with noise, off without)")] = None,
     json_flag: JsonFlag = False,
     json_file: JsonFile = None,
-    csv_out: Annotated[Optional[Path], typer.Option("--csv", help="write the per-cycle record (.csv, or .mf4)")] = None,
-    plot: Annotated[Optional[Path], typer.Option(help="write the paper's figures (PNG, or by suffix: .svg, .pdf)")] = None,
+    csv_out: Annotated[Path | None, typer.Option("--csv", help="write the per-cycle record (.csv, or .mf4)")] = None,
+    plot: Annotated[Path | None, typer.Option(help="write the paper's figures (PNG, or by suffix: .svg, .pdf)")] = None,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="no table")] = False,
 ) -> None:
     """Run the calibrator against the simulated engine and print the paper's figures."""

@@ -6,12 +6,23 @@ daemon): the same C, lead and gamma rule (:func:`railcal.numerics.tuning.design_
 
 from __future__ import annotations
 
-from typing import Annotated, Optional
+from typing import Annotated
 
 import typer
 
-from railcal.cli.common import (EXIT_FAIL, JsonFile, JsonFlag, boundary, console, fail, load_scenario_arg, parse_gains,
-                                print_json, save_json, summary_table)
+from railcal.cli.common import (
+    EXIT_FAIL,
+    JsonFile,
+    JsonFlag,
+    boundary,
+    console,
+    fail,
+    load_scenario_arg,
+    parse_gains,
+    print_json,
+    save_json,
+    summary_table,
+)
 from railcal.numerics.criterion import evaluate
 from railcal.numerics.tuning import DESIGN_THETA, design_gamma, noise_rms, step_cycles
 from railcal.sim.offline import MG, assumed_sensor, design_for_point, expected_theta, point_coefficients
@@ -24,7 +35,7 @@ def command(
     point: Annotated[int, typer.Option(min=0, help="operating point of the scenario")] = 0,
     o2_noise: Annotated[float, typer.Option(min=0, max=0.05, help="O2 sensor noise sigma (mass fraction)")] = 0.001,
     budget_mg: Annotated[float, typer.Option(min=0.001, help="cycle-mean fuel RMS budget, mg")] = 0.25,
-    check: Annotated[Optional[str], typer.Option(help="'L,K': evaluate these gains instead of designing")] = None,
+    check: Annotated[str | None, typer.Option(help="'L,K': evaluate these gains instead of designing")] = None,
     json_flag: JsonFlag = False,
     json_file: JsonFile = None,
 ) -> None:

@@ -35,12 +35,11 @@ from typing import Annotated, Any, Literal, Union, get_args, get_origin
 import annotated_types as at
 from pydantic import BaseModel, ValidationError
 from pydantic.fields import FieldInfo
-from pydantic_core import PydanticUndefined
 
 from railcal.codec import units as units_mod
 from railcal.config import INPUTS, DaemonConfig
 from railcal.errors import ConfigError
-from railcal.scenario import MEASURED_SIGNALS, Scenario
+from railcal.scenario import Scenario
 from railcal.settings import format_validation_error
 
 REGENERATE = "python -m railcal.diag.configdoc"

@@ -23,13 +23,14 @@ import math
 import time
 from collections import deque
 from dataclasses import dataclass, field
+from datetime import UTC
 from pathlib import Path
 
 import can
 
+from railcal.config import INPUTS, DaemonConfig
 from railcal.daemon.assembler import CycleSample
 from railcal.daemon.chain import InputChain
-from railcal.config import INPUTS, DaemonConfig
 from railcal.diag import DaemonFrames
 from railcal.errors import ModelInputError
 from railcal.numerics.constants import LAMBDA_S
@@ -391,9 +392,9 @@ def listen_daemon(bus: can.BusABC, frames: DaemonFrames, timeout_s: float) -> fl
 
 
 def _iso(t: float) -> str:
-    from datetime import datetime, timezone
+    from datetime import datetime
 
-    return datetime.fromtimestamp(t, tz=timezone.utc).astimezone().isoformat(timespec="seconds")
+    return datetime.fromtimestamp(t, tz=UTC).astimezone().isoformat(timespec="seconds")
 
 
 def read_state_dir(directory: Path, expected=None) -> dict:

@@ -31,7 +31,7 @@ class SensorDynamics:
     lag_pole: float = 0.0
 
     @staticmethod
-    def from_time_constant(delay_cycles: int, tau_s: float, cycle_time_s: float) -> "SensorDynamics":
+    def from_time_constant(delay_cycles: int, tau_s: float, cycle_time_s: float) -> SensorDynamics:
         """Build from a lag time constant tau (s) at a cycle time T_cycle = 120/N_e (s)."""
         return SensorDynamics(delay_cycles, math.exp(-cycle_time_s / tau_s) if tau_s > 0 else 0.0)
 

@@ -32,7 +32,6 @@ import numpy as np
 from railcal.numerics.criterion import SensorDynamics, evaluate, transfer_polynomials
 from railcal.numerics.o2model import Coefficients
 
-
 DESIGN_THETA = 1.0
 """theta of the design's gamma = m_f,des / theta (see the module docstring)."""
 

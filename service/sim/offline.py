@@ -26,17 +26,23 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-
 from numpy.lib.stride_tricks import sliding_window_view
 
 from railcal.daemon.guard import WarmUp
+from railcal.errors import ModelInputError
 from railcal.numerics.adaptation import CorrectionDiagnostic, OverrunAdapter
+from railcal.numerics.constants import LAMBDA_S, R_AIR, Y_O2_AIR
 from railcal.numerics.criterion import CriterionResult, SensorDynamics, admissible_ranges, evaluate
 from railcal.numerics.eilc import Eilc
-from railcal.errors import ModelInputError
-from railcal.numerics.constants import LAMBDA_S, R_AIR, Y_O2_AIR
-from railcal.numerics.o2model import (O2Model, coefficients, coefficients_array, fixed_point_array, gas_masses,
-                                      gas_masses_array, lambda_to_o2)
+from railcal.numerics.o2model import (
+    O2Model,
+    coefficients,
+    coefficients_array,
+    fixed_point_array,
+    gas_masses,
+    gas_masses_array,
+    lambda_to_o2,
+)
 from railcal.numerics.plant import EnginePlant, SensorModel
 from railcal.numerics.tuning import GainDesign, design_for_fuel
 from railcal.scenario import Scenario
@@ -175,7 +181,7 @@ def design_for_point(scn: Scenario, point: int = 0) -> GainDesign:
 class SimResult:
     """A run's per-cycle trace plus what the calibrator ended with."""
 
-    trace: "Trace"
+    trace: Trace
     theta_by_cell: dict[int, float]
     gains_by_cell: dict[int, tuple[float, float]]
     designs: dict[int, GainDesign]
@@ -774,7 +780,7 @@ def summarise(scn: Scenario, cycles: int | None = None, gains: tuple[float, floa
     return result, s
 
 
-def run_summary(scn: Scenario, run: "SimResult | Trace", gains: tuple[float, float] | None = None) -> dict:
+def run_summary(scn: Scenario, run: SimResult | Trace, gains: tuple[float, float] | None = None) -> dict:
     """The JSON summary of ``railcal simulate`` (fields named in issues 2 and 7)."""
     trace = run.trace if isinstance(run, SimResult) else run
     s = fuel_summary(trace.desired_mg, trace.actual_mg, scn.activation_cycle, window=scn.learning.cycles_per_iteration)

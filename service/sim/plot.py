@@ -14,14 +14,13 @@ from __future__ import annotations
 import tempfile
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
 from railcal.errors import ConfigError
-
 from railcal.fileio import atomic_path
 
 

@@ -5,12 +5,12 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
-import cantools
 import can
+import cantools
 import pytest
 
 from railcal.codec.inputs import InputCodec
-from railcal.codec.units import (DIESEL_DENSITY_15C_KG_M3, lookup, mass_conversion, to_si)
+from railcal.codec.units import DIESEL_DENSITY_15C_KG_M3, lookup, mass_conversion, to_si
 from railcal.config import load_config
 from railcal.errors import ConfigError
 
