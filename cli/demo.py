@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import tempfile
-from enum import Enum
+from enum import StrEnum
 from pathlib import Path
 from typing import Annotated
 
@@ -33,7 +33,7 @@ from railcal.fileio import StagedOutputs
 from railcal.sim.report import fuel_rows, never_as_none
 
 
-class Route(str, Enum):
+class Route(StrEnum):
     """Where the daemon's theta goes: the bench frame, an ECU's own DBC message, an XCP characteristic."""
 
     bench = "bench"
@@ -47,9 +47,10 @@ AVAILABLE_ROUTES = (Route.bench, Route.ecu_message, Route.xcp)
 
 @boundary
 def command(
-    scenario: Annotated[str, typer.Option("--scenario", "-s", help="shipped scenario name or TOML file")] = "paper-case1",
+    scenario: Annotated[str, typer.Option("--scenario", "-s",
+                                          help="shipped scenario name or TOML file")] = "paper-case1",
     cycles: Annotated[int | None, typer.Option(min=50, max=MAX_CYCLES,
-                                                  help="engine cycles (default: the scenario's)")] = None,
+                                               help="engine cycles (default: the scenario's)")] = None,
     speed: Annotated[float, typer.Option(min=0.1, max=50, help="engine time / wall time")] = 10.0,
     route: Annotated[Route, typer.Option(help="output route of theta: the bench frame RC_Theta, an ECU's own "
                                               "message, an XCP characteristic")] = Route.bench,

@@ -19,8 +19,10 @@ def command(
     instance: Annotated[str | None, typer.Option(help="railcal@INSTANCE: reads /etc/railcal/INSTANCE.toml")] = None,
     interface: Annotated[str | None, typer.Option(help="override bus.interface")] = None,
     channel: Annotated[str | None, typer.Option(help="override bus.channel")] = None,
-    duration: Annotated[float | None, typer.Option(min=0.01, help="stop after this many seconds (default: Ctrl-C)")] = None,
-    json_flag: Annotated[bool, typer.Option("--json", help="no live view: print the final snapshot as JSON on stdout")] = False,
+    duration: Annotated[float | None, typer.Option(min=0.01,
+                                                   help="stop after this many seconds (default: Ctrl-C)")] = None,
+    json_flag: Annotated[bool, typer.Option("--json",
+                                            help="no live view: print the final snapshot as JSON on stdout")] = False,
     json_file: JsonFile = None,
     refresh: Annotated[float, typer.Option(min=0.05, help="refresh period of the live view, s")] = 0.25,
     trend: Annotated[int, typer.Option(min=0, max=10000, help="trend lines over the last N engine cycles "

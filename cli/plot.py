@@ -125,8 +125,8 @@ def _draw(run_csv: Path, output: Path, fmt: str, title: str | None, json_file: P
     info = {"csv": str(run_csv), "image": str(output), "format": fmt, "rows": int(len(a["cycle"])), "fuel": label,
             "activation": activation}
     with StagedOutputs(output, json_file) as out:
-        out.write(output, lambda p: plot_arrays(a["cycle"], a["desired_mg"], a["fuel_mg"], a["theta"], a["fe_predicted"],
-                                                a["fe_measured"], p, title, activation, actual_label=label,
-                                                fe_true=a["fe_true"]))
+        out.write(output, lambda p: plot_arrays(a["cycle"], a["desired_mg"], a["fuel_mg"], a["theta"],
+                                                a["fe_predicted"], a["fe_measured"], p, title, activation,
+                                                actual_label=label, fe_true=a["fe_true"]))
         out.write_text(json_file, json_text(info))
     return info

@@ -27,11 +27,14 @@ from railcal.sim.report import apply_overrides, cycles_text, fuel_rows, never_as
 
 @boundary
 def command(
-    scenario: Annotated[str, typer.Option("--scenario", "-s", help="shipped scenario name or TOML file")] = "paper-case1",
-    cycles: Annotated[int | None, typer.Option(min=1, max=MAX_CYCLES, help="engine cycles (default: the scenario's)")] = None,
+    scenario: Annotated[str, typer.Option("--scenario", "-s",
+                                          help="shipped scenario name or TOML file")] = "paper-case1",
+    cycles: Annotated[int | None, typer.Option(min=1, max=MAX_CYCLES,
+                                               help="engine cycles (default: the scenario's)")] = None,
     gains: Annotated[str | None, typer.Option(help="'L,K' learning and compensation gains, or 'auto'")] = None,
     lead: Annotated[int | None, typer.Option(min=1, help="error lead in cycles (default: the scenario's)")] = None,
-    o2_noise: Annotated[float | None, typer.Option(min=0, max=0.05, help="lambda-sensor noise sigma (O2 mass fraction)")] = None,
+    o2_noise: Annotated[float | None, typer.Option(min=0, max=0.05,
+                                                   help="lambda-sensor noise sigma (O2 mass fraction)")] = None,
     diagnostic: Annotated[bool | None, typer.Option("--diagnostic/--no-diagnostic",
                                                       help="implausible-correction diagnostic on/off")] = None,
     overrun: Annotated[bool | None, typer.Option("--overrun-adaptation/--no-overrun-adaptation",

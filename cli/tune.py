@@ -6,7 +6,7 @@ daemon): the same C, lead and gamma rule (:func:`railcal.numerics.tuning.design_
 
 from __future__ import annotations
 
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 
@@ -55,12 +55,14 @@ def command(
         g = parse_gains(check, "--check")
         if g == "auto" or g is None:
             fail("--check takes 'L,K'")
-        l, k = g
-        res = evaluate(c, gamma, l, k, lead, sensor)
-        out = {"L": l, "K": k, "max_rho": res.max_rho, "margin": res.margin, "inner_loop_stable": res.inner_loop_stable,
-               "criterion_holds": res.holds,
-               "expected_cycles_to_1pct": step_cycles(c, gamma, l, k, cal.cycles_per_iteration, lead, sensor),
-               "expected_fuel_rms_mg": noise_rms(c, gamma, l, k, cal.cycles_per_iteration, lead, o2_noise, sensor) / MG}
+        gain_l, k = g
+        res = evaluate(c, gamma, gain_l, k, lead, sensor)
+        n = cal.cycles_per_iteration
+        out: dict[str, Any] = {
+            "L": gain_l, "K": k, "max_rho": res.max_rho, "margin": res.margin,
+            "inner_loop_stable": res.inner_loop_stable, "criterion_holds": res.holds,
+            "expected_cycles_to_1pct": step_cycles(c, gamma, gain_l, k, n, lead, sensor),
+            "expected_fuel_rms_mg": noise_rms(c, gamma, gain_l, k, n, lead, o2_noise, sensor) / MG}
         ok = res.holds and out["expected_fuel_rms_mg"] <= budget_mg
     else:
         try:
@@ -89,7 +91,8 @@ def command(
                  f"({'holds' if out['criterion_holds_at_expected_theta'] else 'VIOLATED'})"),
                 ("inner loop", "stable" if out["inner_loop_stable"] else "UNSTABLE"),
                 ("expected cycles to 1 % (10 % step)", cycles_text(out["expected_cycles_to_1pct"])),
-                (f"expected fuel RMS at sigma {o2_noise:g}", f"{out['expected_fuel_rms_mg']:.3f} mg (budget {budget_mg:g})")]
+                (f"expected fuel RMS at sigma {o2_noise:g}",
+                 f"{out['expected_fuel_rms_mg']:.3f} mg (budget {budget_mg:g})")]
         if "admissible" in out:
             rows.append(("admissible / candidates", f"{out['admissible']} / {out['candidates']}"))
         title = f"{'check' if check else 'tune'} {scn.name} point {point}"

@@ -111,7 +111,8 @@ DESCRIPTIONS: dict[str, str] = {
     "EngineSection.stroke_m": "piston stroke",
     "EngineSection.conrod_m": "connecting-rod length",
     "EngineSection.compression_ratio": "geometric compression ratio",
-    "EngineSection.overlap_area_ratio": "peak effective valve flow area in the overlap over the piston area (eqs 25-29)",
+    "EngineSection.overlap_area_ratio":
+        "peak effective valve flow area in the overlap over the piston area (eqs 25-29)",
     "EngineSection.exhaust_manifold_volume_m3": "exhaust manifold volume up to the O2 sensor",
     "EngineSection.intake_manifold_volume_m3": "intake manifold volume",
     "EngineSection.exhaust_events_per_step": "n_ev: exhaust events per model step (1 = the paper's form)",
@@ -122,7 +123,8 @@ DESCRIPTIONS: dict[str, str] = {
     "LearningSection.cycles_per_iteration": "N: engine cycles per learning iteration (the period of theta's pattern)",
     "LearningSection.theta_min": "lower clamp of theta",
     "LearningSection.theta_max": "upper clamp of theta",
-    "LearningSection.closure": "mass balance of the O2 model: eq (5) (correct), or eq (30) (the paper's, for comparison)",
+    "LearningSection.closure":
+        "mass balance of the O2 model: eq (5) (correct), or eq (30) (the paper's, for comparison)",
     "LearningSection.diagnostic_debounce_cycles": "cycles the implausible correction must persist before the freeze",
     "GuardSection.speed_band_rpm": "steady: engine speed within +- this over the window",
     "GuardSection.fuel_band_mg": "steady: desired fuel within +- this over the window",
@@ -190,7 +192,8 @@ DAEMON_EXAMPLES: dict[str, Example] = {
     "": Example('dbc = ["builtin:railcal.dbc", "ecu/engine.dbc"]\n',
                 "The bench interface plus the ECU's own DBC (relative to the config file)."),
     "bus": Example('[bus]\ninterface = "pcan"\nchannel = "PCAN_USBBUS1"\nbitrate = 250000\n',
-                   "A PEAK USB adapter on a 250 kbit/s J1939 bus (on socketcan the bit rate is set by systemd-networkd)."),
+                   "A PEAK USB adapter on a 250 kbit/s J1939 bus "
+                   "(on socketcan the bit rate is set by systemd-networkd)."),
     "inputs.<name>": Example(
         '[inputs.fuel_desired]\nmessage = "EMS_FuelSystem"\nsignal = "InjQtyMain"\nunit = "mm3/st"\n\n'
         '[inputs.intake_pressure]\nmessage = "IC1"\nsignal = "EngIntakeManifold1Press"\nunit = "kPa"\n'
@@ -247,7 +250,8 @@ SCENARIO_EXAMPLES: dict[str, Example] = {
                       "1000 cycles at 1400 rpm, then 1800 rpm until the end."),
     "real_injector": Example('[real_injector]\ndischarge_coefficient = 0.66\narea_m2 = 1.6e-7\n'
                              'fuel_density_kg_m3 = 832.0\n',
-                             "The simulated engine's injector flows 6 % less than the model's: theta should learn ~1.06."),
+                             "The simulated engine's injector flows 6 % less than the model's: "
+                             "theta should learn ~1.06."),
     "model_injector": Example('[model_injector]\ndischarge_coefficient = 0.7\narea_m2 = 1.6e-7\n'
                               'fuel_density_kg_m3 = 832.0\n', "What the calibrator believes."),
     "rail": Example('[rail]\nsensor_offset_pa = 2e6\n\n[[rail.waves]]\namplitude_pa = 5e6\nfrequency_hz = 40\n',
@@ -310,7 +314,8 @@ def _strip_optional(ann: Any) -> tuple[Any, bool]:
     if get_origin(ann) in (Union, types.UnionType):
         args = [a for a in get_args(ann) if a is not type(None)]
         if len(args) < len(get_args(ann)):
-            return (args[0] if len(args) == 1 else Union[tuple(args)]), True
+            # a Union built at run time from a list of types: there is no `X | Y` spelling for that
+            return (args[0] if len(args) == 1 else Union[tuple(args)]), True  # noqa: UP007
     return ann, False
 
 
@@ -334,7 +339,8 @@ def _type_name(ann: Any) -> str:
         return "[" + ", ".join(_type_name(a) for a in args) + "]"
     if origin is dict:
         return f"table of {_type_name(args[1])}"
-    return {int: "integer", float: "float", bool: "boolean", str: "string", Path: "path"}.get(ann, getattr(ann, "__name__", str(ann)))
+    return {int: "integer", float: "float", bool: "boolean", str: "string", Path: "path"}.get(
+        ann, getattr(ann, "__name__", str(ann)))
 
 
 def _literals(ann: Any) -> list[Any]:
@@ -438,7 +444,8 @@ def _rst_to_md(text: str) -> str:
 def _doc(model: type[BaseModel]) -> str:
     doc = model.__doc__ or SECTION_TEXT.get(model.__name__, "")
     lines = [ln.strip() for ln in doc.strip().splitlines()]
-    paras, cur = [], []
+    paras: list[str] = []
+    cur: list[str] = []
     for ln in lines:
         if ln.startswith("- ") and cur:  # a list item starts its own paragraph
             paras.append(" ".join(cur))
@@ -480,7 +487,8 @@ def sections(root: type[BaseModel], named: dict[str, list[str]] | None = None) -
                              False, not info.is_required(), allowed))
             else:
                 sec.keys.append(Key(name, _type_name(ann) + (" or unset" if opt else ""),
-                                    _default(info), _bounds(model, name, info), _unit(model, name), _description(model, name, info)))
+                                    _default(info), _bounds(model, name, info), _unit(model, name),
+                                    _description(model, name, info)))
         for args in subs:
             walk(*args)
 
@@ -567,7 +575,8 @@ def _anchor(prefix: str, path: str) -> str:
 
 
 def _inputs_table() -> list[str]:
-    rows = ["| input | dimension | required | plausible range (SI) | largest rate per s (SI) |", "|---|---|---|---|---|"]
+    rows = ["| input | dimension | required | plausible range (SI) | largest rate per s (SI) |",
+            "|---|---|---|---|---|"]
     si = {"speed": "rpm", "mass": "kg", "ratio": "-", "pressure": "Pa", "temperature": "K", "count": ""}
     for name, (dim, req, (lo, hi), rate) in INPUTS.items():
         rng = f"{_num(lo)} .. {_num(hi)} {si.get(dim, '')}".rstrip()
@@ -583,7 +592,8 @@ def _units_table() -> list[str]:
         bases = [n for n in plain if any(f"{n}{s}".lower() in (m.lower() for m in names) for s in units_mod.PER_STROKE)]
         if bases:
             cells.append("and per stroke " + ", ".join(f"`{b}`" for b in bases) + " with "
-                         + ", ".join(f"`{s}`" for s in units_mod.PER_STROKE) + f" (`{bases[0]}{units_mod.PER_STROKE[0]}`)")
+                         + ", ".join(f"`{s}`" for s in units_mod.PER_STROKE)
+                         + f" (`{bases[0]}{units_mod.PER_STROKE[0]}`)")
         by_dim[dim] = cells
     rows = ["| dimension | SI | unit names (case-insensitive) |", "|---|---|---|"]
     si = {"pressure": "Pa", "temperature": "K", "mass": "kg", "volume": "m³ (fuel: converted to kg)", "speed": "rpm",
@@ -697,7 +707,8 @@ def missing_examples() -> list[str]:
     """Sections with keys of their own and no worked example (a meta-check for the tests)."""
     out = []
     daemon_models = {s.model for s in sections(DaemonConfig, {"inputs": list(INPUTS)})}
-    for root, examples, prefix in ((DaemonConfig, DAEMON_EXAMPLES, "daemon"), (Scenario, SCENARIO_EXAMPLES, "scenario")):
+    roots = ((DaemonConfig, DAEMON_EXAMPLES, "daemon"), (Scenario, SCENARIO_EXAMPLES, "scenario"))
+    for root, examples, prefix in roots:
         for sec in sections(root):
             if sec.path in examples or (root is Scenario and sec.model in daemon_models):
                 continue

@@ -25,9 +25,11 @@ from collections import deque
 from dataclasses import dataclass, field
 from datetime import UTC
 from pathlib import Path
+from typing import TYPE_CHECKING, cast
 
 import can
 
+from railcal.codec.outputs import decode_numbers
 from railcal.config import INPUTS, DaemonConfig
 from railcal.daemon.assembler import CycleSample
 from railcal.daemon.chain import InputChain
@@ -35,6 +37,11 @@ from railcal.diag import DaemonFrames
 from railcal.errors import ModelInputError
 from railcal.numerics.constants import LAMBDA_S
 from railcal.numerics.o2model import gas_masses, o2_to_lambda
+
+if TYPE_CHECKING:  # rich is imported where the views are drawn
+    from rich.console import JustifyMethod, RenderableType
+
+    from railcal.daemon.state import LearnedState
 
 SI_UNITS = {"speed": "rpm", "mass": "kg", "pressure": "Pa", "temperature": "K", "ratio": "frac (mass)",
             "count": "", "time": "s"}
@@ -204,7 +211,7 @@ class MonitorState:
             return
         dec = self.codec.lookup(msg.arbitration_id, msg.is_extended_id)
         try:
-            phys = dec.message.decode(bytes(msg.data), decode_choices=False) if dec is not None else {}
+            phys = decode_numbers(dec.message, bytes(msg.data)) if dec is not None else {}
         except Exception:  # cannot happen after an accepted decode; a display must not die of it
             phys = {}
         for ch, v in accepted:
@@ -283,8 +290,10 @@ def render(snap: dict, title: str = "railcal monitor"):
     head = Text(f"{title}   {snap['frames']} frames in {snap['elapsed_s']:.1f} s   "
                 f"unknown IDs {snap['frames_unknown']}   error frames {snap['error_frames']}", style="bold")
     t = Table(title="inputs (after railcal's E2E / range / rate checks)", title_justify="left")
-    for col, just in (("input", "left"), ("message.signal", "left"), ("value", "right"), ("unit", "left"),
-                      ("SI", "right"), ("SI unit", "left"), ("age", "right"), ("rate", "right")):
+    columns: tuple[tuple[str, JustifyMethod], ...] = (
+        ("input", "left"), ("message.signal", "left"), ("value", "right"), ("unit", "left"),
+        ("SI", "right"), ("SI unit", "left"), ("age", "right"), ("rate", "right"))
+    for col, just in columns:
         t.add_column(col, justify=just)
     for name, i in snap["inputs"].items():
         age = "never" if i["age_s"] is None else f"{i['age_s'] * 1000:.0f} ms"
@@ -315,7 +324,7 @@ def render(snap: dict, title: str = "railcal monitor"):
     untrusted = [m for m, ok in snap["e2e_trusted"].items() if not ok]
     c.add_row("E2E not trusted", ", ".join(untrusted) or "none", style="red" if untrusted else None)
 
-    parts = [head, t, c]
+    parts: list[RenderableType] = [head, t, c]
     tr = snap.get("trend")
     if tr and tr["cycles"]:
         parts.append(trend_table(tr))
@@ -338,8 +347,9 @@ def trend_table(trend: dict, width: int | None = None):
     n = len(trend["cycles"])
     first, last = trend["cycles"][0], trend["cycles"][-1]
     t = Table(title=f"trends: last {n} engine cycles ({first}..{last})", title_justify="left")
-    for col, just in (("series", "left"), ("trend", "left"), ("last", "right"), ("min .. max", "right"),
-                      ("unit", "left")):
+    columns: tuple[tuple[str, JustifyMethod], ...] = (
+        ("series", "left"), ("trend", "left"), ("last", "right"), ("min .. max", "right"), ("unit", "left"))
+    for col, just in columns:
         t.add_column(col, justify=just, no_wrap=True)
     for key, (label, unit, fmt) in TREND_SERIES.items():
         vals = trend[key]
@@ -442,7 +452,7 @@ def read_state_dir(directory: Path, expected=None) -> dict:
     if best is None:
         out["problems"].append("no usable state generation: the daemon starts from theta = 1")
         return out
-    st = best.state
+    st = cast("LearnedState", best.state)  # newest() and restorable() return usable generations only
     out.update({"used": best.name, "used_from": source, "seq": st.seq, "saved_at": _iso(st.saved_at),
                 "saved_at_unix": st.saved_at, "age_s": round(time.time() - st.saved_at, 1),
                 "cycles_per_iteration": st.cycles_per_iteration, "offsets": st.offsets})
@@ -462,5 +472,6 @@ def status_report(frames: DaemonFrames, listened_s: float, state: dict) -> dict:
         bus.update(st.as_dict())
         bus["status_age_s"] = round(now - st.time, 3)
     if th is not None:
-        bus.update({"theta": th.theta, "cell": th.cell, "theta_valid": th.valid, "theta_age_s": round(now - th.time, 3)})
+        bus.update({"theta": th.theta, "cell": th.cell, "theta_valid": th.valid,
+                    "theta_age_s": round(now - th.time, 3)})
     return {"daemon_running": st is not None, "bus": bus, "state": state}

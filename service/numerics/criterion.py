@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -51,7 +52,9 @@ def transfer_polynomials(c: Coefficients, sensor: SensorDynamics | None = None) 
     return num, den
 
 
-def transfer_function(c: Coefficients, z: np.ndarray | complex, sensor: SensorDynamics | None = None):
+def transfer_function(
+    c: Coefficients, z: np.ndarray | complex, sensor: SensorDynamics | None = None
+) -> np.ndarray | complex:
     """G(z) = (C7 z + C5 C4 - C1 C7)/(z^2 - (C1 + C6) z + C1 C6 - C2 C5), times S(z) if given."""
     num, den = transfer_polynomials(c, sensor)
     return np.polyval(num, z) / np.polyval(den, z)
@@ -168,14 +171,14 @@ def admissible_ranges(
     c: Coefficients, gamma_kg: float, lead: int = 1, sensor: SensorDynamics | None = None,
     l_span: tuple[float, float] = (-80.0, 10.0), k_span: tuple[float, float] = (-40.0, 15.0),
     steps: int = 181,
-) -> dict:
+) -> dict[str, Any]:
     """Summarise where (54') holds: L range at K = 0, K = L diagonal range, and the full grid extents."""
     ls = np.linspace(*l_span, steps)
     ks = np.linspace(*k_span, steps)
     grid = gain_region(c, gamma_kg, ls, ks, lead, sensor)
     ok = grid < 1.0
 
-    def _span(mask: np.ndarray, values: np.ndarray) -> list[float] | None:
+    def _span(mask: np.ndarray | np.bool_, values: np.ndarray) -> list[float] | None:
         if not mask.any():
             return None
         idx = np.nonzero(mask)[0]

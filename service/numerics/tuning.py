@@ -56,7 +56,8 @@ class GainDesign:
     admissible: int
 
 
-def noise_rms(c: Coefficients, gamma_kg: float, l: float, k: float, n: int, lead: int, sigma: float,
+# `l` is the paper's learning gain L (eq 38), a parameter name callers may pass: kept as it is.
+def noise_rms(c: Coefficients, gamma_kg: float, l: float, k: float, n: int, lead: int, sigma: float,  # noqa: E741
               sensor: SensorDynamics | None = None, points: int = 16384) -> float:
     """Cycle-mean fuel RMS (kg) caused by white O2 noise of ``sigma`` through the closed loop."""
     num, den = transfer_polynomials(c, sensor)
@@ -69,7 +70,7 @@ def noise_rms(c: Coefficients, gamma_kg: float, l: float, k: float, n: int, lead
     return float(sigma * math.sqrt(np.mean(np.abs(t) ** 2)))
 
 
-def step_cycles(c: Coefficients, gamma_kg: float, l: float, k: float, n: int, lead: int,
+def step_cycles(c: Coefficients, gamma_kg: float, l: float, k: float, n: int, lead: int,  # noqa: E741 (L, eq 38)
                 sensor: SensorDynamics | None = None, step: float = 0.10, band: float = 0.01,
                 horizon: int = 3000) -> int:
     """Cycles until a ``step`` (relative) injector-flow error stays within ``band`` (linear loop).
@@ -162,24 +163,25 @@ def design_gains(c: Coefficients, gamma_kg: float, n: int, lead: int, o2_sigma: 
         v_i = q_i + (a_r * u_i + a_i * u_r)
         t2 = (gamma_kg * gamma_kg) * (u_r * u_r + u_i * u_i) / (v_r * v_r + v_i * v_i)
         rms = o2_sigma * np.sqrt(np.mean(t2, axis=1))
-        for l, mr, r in zip(ls[ok].tolist(), max_rho[ok].tolist(), rms.tolist()):
+        for gain_l, mr, r in zip(ls[ok].tolist(), max_rho[ok].tolist(), rms.tolist()):
             if r <= budget_kg:
-                feasible.append((mr, l, k, r))
+                feasible.append((mr, gain_l, k, r))
     if not feasible:
         raise ValueError("no admissible gains meet the fuel-noise budget; raise the budget or lower the noise")
     # rank by a cheap proxy first, then the time-domain settle on the best few
     scored = []
-    for max_rho, l, k, rms in feasible:
-        scored.append((_dc_rate(c, gamma_kg, l, k, lead, sensor), max_rho, l, k, rms))
+    for max_rho, gain_l, k, rms in feasible:
+        scored.append((_dc_rate(c, gamma_kg, gain_l, k, lead, sensor), max_rho, gain_l, k, rms))
     scored.sort()
-    best = None
-    for _, max_rho, l, k, rms in scored[:40]:
-        cyc = step_cycles(c, gamma_kg, l, k, n, lead, sensor)
+    best: tuple[tuple[int, float], float, float, float, float, int] | None = None
+    for _, max_rho, gain_l, k, rms in scored[:40]:
+        cyc = step_cycles(c, gamma_kg, gain_l, k, n, lead, sensor)
         key = (cyc, rms)
         if best is None or key < best[0]:
-            best = (key, l, k, max_rho, rms, cyc)
-    (_, l, k, max_rho, rms, cyc) = best  # type: ignore[misc]
-    return GainDesign(l, k, max_rho, 1.0 - max_rho, cyc, rms * 1e6, total, len(feasible))
+            best = (key, gain_l, k, max_rho, rms, cyc)
+    assert best is not None  # feasible is not empty (checked above), so neither is scored[:40]
+    (_, gain_l, k, max_rho, rms, cyc) = best
+    return GainDesign(gain_l, k, max_rho, 1.0 - max_rho, cyc, rms * 1e6, total, len(feasible))
 
 
 def design_for_fuel(c: Coefficients, m_f_des_kg: float, n: int, lead: int, o2_sigma: float, budget_kg: float,
@@ -194,6 +196,7 @@ def design_for_fuel(c: Coefficients, m_f_des_kg: float, n: int, lead: int, o2_si
     return design_gains(c, design_gamma(m_f_des_kg), n, lead, o2_sigma, budget_kg, sensor)
 
 
-def _dc_rate(c, gamma_kg, l, k, lead, sensor) -> float:
-    res = evaluate(c, gamma_kg, l, k, lead, sensor, points=3)
+def _dc_rate(c: Coefficients, gamma_kg: float, gain_l: float, k: float, lead: int,
+             sensor: SensorDynamics | None) -> float:
+    res = evaluate(c, gamma_kg, gain_l, k, lead, sensor, points=3)
     return res.rho_dc

@@ -14,6 +14,7 @@ import uuid
 from collections.abc import Callable
 from importlib import resources
 from pathlib import Path
+from typing import Any
 
 import can
 import numpy as np
@@ -64,7 +65,7 @@ RATE_UNCHECKED_PER_S = 1e12
 (the codec's shortest rate interval), i.e. no rate-of-change rejection."""
 
 
-ECU_MESSAGE_OUTPUT = {"route": "ecu-message", "dbc": "j1939-trim.dbc", "theta_message": "INJ_TRIM",
+ECU_MESSAGE_OUTPUT: dict[str, Any] = {"route": "ecu-message", "dbc": "j1939-trim.dbc", "theta_message": "INJ_TRIM",
                       "theta_signal": "InjQtyTrim", "theta_form": "percent", "source_address": 0x2A}
 """``railcal demo --route ecu-message``: theta as an ECU's own J1939 trim message (dbc/j1939-trim.dbc:
 one 16-bit signed percent trim, no CRC, no counter, no cell), sent with source address 0x2A."""
@@ -157,12 +158,16 @@ def run_demo(scn: Scenario, cycles: int, speed: float, state_dir: Path,
     channel = f"railcal-demo-{uuid.uuid4().hex[:8]}"
     cfg = demo_config(scn, state_dir, channel, min_timeout_wall_s, route)
     slave = None
+    xcp_cycle_ref = None
     if route == "xcp":
         from railcal.sim.xcp_slave import XcpSlave
         from railcal.xcp.settings import load_a2l
 
         cfg = xcp_config(cfg)
-        slave = XcpSlave(load_a2l(cfg.output.xcp), "virtual", channel, fallback_timeout_s=0.5).start()
+        xcp = cfg.output.xcp
+        assert xcp is not None  # xcp_config puts the route's [output.xcp] section in
+        slave = XcpSlave(load_a2l(xcp), "virtual", channel, fallback_timeout_s=0.5).start()
+        xcp_cycle_ref = xcp.cycle_ref_characteristic
     first_learning: list[int] = []
     fe_pred = np.full(cycles, np.nan)
     fe_meas = np.full(cycles, np.nan)
@@ -192,7 +197,7 @@ def run_demo(scn: Scenario, cycles: int, speed: float, state_dir: Path,
             ecu = EcuSimulator(scn, bus, speed=speed, min_timeout_wall_s=min_timeout_wall_s, lockstep_s=lockstep_s,
                                route=ecu_route if slave is None else None, engine_timestamps=True,
                                late_share=late_share, fallback=fallback, xcp=slave,
-                               xcp_cycle_ref=cfg.output.xcp.cycle_ref_characteristic if slave is not None else None)
+                               xcp_cycle_ref=xcp_cycle_ref)
             rec = ecu.run(cycles, progress)
         daemon.stop()
         thread.join(timeout=10.0)

@@ -17,6 +17,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Generic, TypeVar
 
 import numpy as np
 
@@ -108,15 +109,19 @@ def plot_trace(trace, out: str | Path, title: str = "", activation: int | None =
                 trace.fe_measured, out, title, activation)
 
 
+T = TypeVar("T")
+"""What a :func:`follow` redraw returns."""
+
+
 @dataclass
-class FollowResult:
+class FollowResult(Generic[T]):
     """What :func:`follow` did."""
 
     redraws: int
     """images written"""
     reason: str
     """why it ended: ``"stopped"`` (the stop event, Ctrl-C) or ``"idle"`` (the record stopped growing)"""
-    last: object = None
+    last: T | None = None
     """what the last successful ``redraw`` returned"""
     error: ConfigError | None = None
     """the last read failure (a record that was not readable yet), if the last attempt failed"""
@@ -135,8 +140,8 @@ def _complete_part(path: Path, snapshot: Path) -> int | None:
     return end
 
 
-def follow(path: str | Path, redraw: Callable[[Path], object], *, interval_s: float = 2.0, idle_s: float = 300.0,
-           stop: threading.Event | None = None, on_redraw: Callable[[object], None] | None = None) -> FollowResult:
+def follow(path: str | Path, redraw: Callable[[Path], T], *, interval_s: float = 2.0, idle_s: float = 300.0,
+           stop: threading.Event | None = None, on_redraw: Callable[[T], None] | None = None) -> FollowResult[T]:
     """Call ``redraw(file)`` each time the record ``path`` has grown, until ``stop`` is set or it has
     not grown for ``idle_s`` seconds.
 
@@ -156,8 +161,11 @@ def follow(path: str | Path, redraw: Callable[[Path], object], *, interval_s: fl
     path = Path(path)
     stop = stop or threading.Event()
     csv_like = path.suffix.lower() != ".mf4"
-    redraws, last, error = 0, None, None
-    seen = None
+    redraws = 0
+    last: T | None = None
+    error: ConfigError | None = None
+    seen: int | tuple[int, int] | None = None
+    sig: int | tuple[int, int] | None
     changed_at = time.monotonic()
     with tempfile.TemporaryDirectory(prefix="railcal-follow-") as tmp:
         snapshot = Path(tmp) / path.name
