@@ -12,38 +12,51 @@ in [0, 1], never percent (SPEC 6.6).
 from __future__ import annotations
 
 import math
-from typing import Literal, NamedTuple
+from typing import TYPE_CHECKING, Generic, Literal, NamedTuple, TypeAlias
+
+from typing_extensions import TypeVar  # TypeVar(default=...) (PEP 696) is in typing from Python 3.13
 
 from railcal.errors import ModelInputError
 from railcal.numerics.constants import AFR_ST, LAMBDA_S, M_EXHAUST, M_O2, R_AIR, Y_O2_AIR
 from railcal.numerics.geometry import EngineGeometry
 
+if TYPE_CHECKING:
+    import numpy as np
+    import numpy.typing as npt
+
 Closure = Literal["eq5", "eq30"]
 
+FloatOrArray: TypeAlias = "float | npt.NDArray[np.float64]"
+"""A signal of one cycle: a number, or one number per noise seed (the ``*_array`` functions)."""
 
-class GasMasses(NamedTuple):
+F = TypeVar("F", default=float, covariant=True)
+"""The field type of :class:`GasMasses` and :class:`Coefficients`: float, or arrays from the
+``*_array`` functions (``GasMasses[FloatOrArray]``)."""
+
+
+class GasMasses(NamedTuple, Generic[F]):
     """Per-cylinder, per-cycle gas masses of eqs (21)-(27), kg."""
 
-    m_c: float
+    m_c: F
     """trapped cylinder mass at IVC (21)"""
-    m_e: float
+    m_e: F
     """exhaust manifold mass (22)"""
-    m_ic: float
+    m_ic: F
     """intake manifold -> cylinder (24)"""
-    m_ec: float
+    m_ec: F
     """exhaust manifold -> cylinder back-flow in the overlap (25), clipped at 0"""
 
 
-class Coefficients(NamedTuple):
+class Coefficients(NamedTuple, Generic[F]):
     """LPV coefficients C1..C7 of eqs (10)-(16) at one cycle."""
 
-    c1: float
-    c2: float
-    c3: float
-    c4: float
-    c5: float
-    c6: float
-    c7: float
+    c1: F
+    c2: F
+    c3: F
+    c4: F
+    c5: F
+    c6: F
+    c7: F
 
 
 def _positive(name: str, value: float) -> None:
@@ -163,7 +176,7 @@ class O2Model:
         self.closure = closure
         self.f_c = Y_O2_AIR
         self.f_e = Y_O2_AIR
-        self._key: tuple | None = None
+        self._key: tuple[float, float, float, float, float, float] | None = None
         self._mf: float | None = None
         self._masses: GasMasses | None = None
         self._coef: Coefficients | None = None
@@ -173,14 +186,16 @@ class O2Model:
     ) -> Coefficients:
         """C1..C7 for these signals; gas masses and coefficients are cached separately on their inputs."""
         key = (p_i, t_i, p_e, t_e, speed_rpm, eta_v)
-        if key != self._key:
-            self._masses = gas_masses(self.geom, p_i, t_i, p_e, t_e, speed_rpm, eta_v)
+        masses = self._masses
+        if key != self._key or masses is None:  # masses is None only while _key is None
+            masses = self._masses = gas_masses(self.geom, p_i, t_i, p_e, t_e, speed_rpm, eta_v)
             self._key = key
             self._mf = None
-        if m_f != self._mf:
-            self._coef = coefficients(self._masses, m_f, self.closure, self.geom.exhaust_events_per_step)
+        coef = self._coef
+        if m_f != self._mf or coef is None:  # coef is None only while _mf is None
+            coef = self._coef = coefficients(masses, m_f, self.closure, self.geom.exhaust_events_per_step)
             self._mf = m_f
-        return self._coef  # type: ignore[return-value]
+        return coef
 
     @property
     def masses(self) -> GasMasses | None:
@@ -206,6 +221,7 @@ class O2Model:
         if not (0.0 <= f_i <= 1.0):
             raise ModelInputError("F_i", f_i, "intake O2 mass fraction must be in [0, 1]")
         f_c, f_e = self.f_c, self.f_e
+        # _masses: set by coefficients_for (above), typed Optional for the state before the first call
         if self._masses.m_c * f_c < LAMBDA_S * m_f:  # type: ignore[union-attr]
             raise ModelInputError("m_f", m_f, "rich mixture: m_c F_c < lambda_s m_f (combustion model needs O2 excess)")
         self.f_c = c1 * f_c + c2 * f_e + c3 * f_i + c4 * m_f
@@ -243,7 +259,7 @@ def o2_mole_to_mass(x_o2: float, molar_mass_exhaust: float = M_EXHAUST) -> float
 # --- the same equations on arrays (one value per noise seed; railcal.sim.offline's ensemble) -----
 
 
-def _positive_array(name: str, value) -> None:
+def _positive_array(name: str, value: FloatOrArray) -> None:
     import numpy as np
 
     v = np.asarray(value, dtype=float)
@@ -251,7 +267,8 @@ def _positive_array(name: str, value) -> None:
         raise ModelInputError(name, float(v.flat[np.argmin((0.0 < v) & (v < math.inf))]), "must be a finite number > 0")
 
 
-def gas_masses_array(geom: EngineGeometry, p_i, t_i, p_e, t_e, speed_rpm, eta_v: float) -> GasMasses:
+def gas_masses_array(geom: EngineGeometry, p_i: FloatOrArray, t_i: FloatOrArray, p_e: FloatOrArray,
+                     t_e: FloatOrArray, speed_rpm: FloatOrArray, eta_v: float) -> GasMasses[FloatOrArray]:
     """:func:`gas_masses` (eqs 21-27) element-wise on arrays of signals (numpy broadcasting).
 
     :raises ModelInputError: as :func:`gas_masses`, if any element fails.
@@ -275,7 +292,8 @@ def gas_masses_array(geom: EngineGeometry, p_i, t_i, p_e, t_e, speed_rpm, eta_v:
     return GasMasses(m_c, m_e, m_ic, m_ec)
 
 
-def coefficients_array(g: GasMasses, m_f, closure: Closure = "eq5", n_ev: int = 1) -> Coefficients:
+def coefficients_array(g: GasMasses[FloatOrArray], m_f: FloatOrArray, closure: Closure = "eq5",
+                       n_ev: int = 1) -> Coefficients[FloatOrArray]:
     """:func:`coefficients` (eqs 10-16, beta form of SPEC 2.5) element-wise on arrays.
 
     :raises ModelInputError: as :func:`coefficients`, if any element fails.
@@ -298,7 +316,8 @@ def coefficients_array(g: GasMasses, m_f, closure: Closure = "eq5", n_ev: int = 
                         -beta * LAMBDA_S / m)
 
 
-def fixed_point_array(c: Coefficients, f_i, m_f):
+def fixed_point_array(c: Coefficients[FloatOrArray], f_i: FloatOrArray,
+                      m_f: FloatOrArray) -> tuple[FloatOrArray, FloatOrArray]:
     """:func:`fixed_point` element-wise on arrays: (F_c*, F_e*)."""
     import numpy as np
 

@@ -54,7 +54,8 @@ class RailPressure:
         p = self.at(t)
         if mean_pa is not None:
             p = p - self.mean_pa + np.asarray(mean_pa)[:, None]
-        return np.sqrt(np.maximum(p - p_cyl_pa, 0.0)).mean(axis=1)
+        per_cycle: np.ndarray = np.sqrt(np.maximum(p - p_cyl_pa, 0.0)).mean(axis=1)  # numpy types mean(axis=) Any
+        return per_cycle
 
 
 class SensorModel:

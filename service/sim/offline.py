@@ -35,6 +35,7 @@ from railcal.numerics.constants import LAMBDA_S, R_AIR, Y_O2_AIR
 from railcal.numerics.criterion import CriterionResult, SensorDynamics, admissible_ranges, evaluate
 from railcal.numerics.eilc import Eilc
 from railcal.numerics.o2model import (
+    FloatOrArray,
     O2Model,
     coefficients,
     coefficients_array,
@@ -53,7 +54,8 @@ from railcal.sim.report import theta_figures
 MG = 1e-6  # kg per mg
 ENSEMBLE_CHUNK = 250  # most seeds per array run of the ensemble
 ENSEMBLE_MEMORY = 256 * 2**20  # bytes of per-cycle arrays per array run; fewer than 8 seeds fit: seed by seed
-ENSEMBLE_RUNS = 100  # noise seeds of the ensemble figures (summarise's default with noise); 20 leave 0.05 mg RMS of noise in the mean
+# noise seeds of the ensemble figures (summarise's default with noise); 20 leave 0.05 mg RMS of noise in the mean
+ENSEMBLE_RUNS = 100
 
 
 @dataclass
@@ -466,10 +468,10 @@ def simulate_seeds(scn: Scenario, seeds: list[int], cycles: int | None = None,
     meas_out = m_y + ls.bias + lam_noise[0]
     a_delay, eta_m = cm.sensor_delay_cycles, cm.volumetric_efficiency
     y_model = None  # the model's sensor output state, from cycle 1 on
-    a_buf: list[np.ndarray] = []
+    a_buf: list[FloatOrArray] = []
     a_pole = 0.0
     mf_c = mf_e = None
-    pred_out = np.full(r, math.nan)
+    pred_out: FloatOrArray = np.full(r, math.nan)
 
     # EILC per cell: (r, N) buffers, one slot position for all seeds (each seed steps every cycle)
     big_n = cal.cycles_per_iteration
@@ -608,6 +610,7 @@ def simulate_seeds(scn: Scenario, seeds: list[int], cycles: int | None = None,
         p_i, t_i, p_e, t_e, spd, eta, egr = (a[k] for a in true_sig)
         plant_model.coefficients_for(p_i, t_i, p_e, t_e, spd, eta, 0.0)
         g = plant_model.masses
+        assert g is not None  # coefficients_for has just set them
         c1, c2, c3, c4, c5, c6, c7 = coefficients_array(g, delivered, "eq5", n_ev)
         if np.any(g.m_c * pf_c < LAMBDA_S * delivered):
             raise ModelInputError("m_f", float(np.max(delivered)),
@@ -621,14 +624,16 @@ def simulate_seeds(scn: Scenario, seeds: list[int], cycles: int | None = None,
         else:
             pf_i = np.full(r, Y_O2_AIR)
         if k >= 1:
-            sig = [a[:, k] if a.ndim == 2 else float(a[k]) for a in m_sig]
+            s_pi, s_ti, s_pe, s_te = (a[:, k] if a.ndim == 2 else float(a[k]) for a in m_sig)
             if noisy_model:
-                gm = gas_masses_array(geom, *sig, mspd[k], eta_m)
+                gm = gas_masses_array(geom, s_pi, s_ti, s_pe, s_te, mspd[k], eta_m)
                 cc = coefficients_array(gm, mf, cal.closure, n_ev)
                 m_c_model = gm.m_c
-            else:
-                cc = cal_model.coefficients_for(*sig, mspd[k], eta_m, mf)
-                m_c_model = cal_model.masses.m_c
+            else:  # no signal is noisy: all four are floats (float() is their identity)
+                cc = cal_model.coefficients_for(float(s_pi), float(s_ti), float(s_pe), float(s_te), mspd[k], eta_m, mf)
+                cal_masses = cal_model.masses
+                assert cal_masses is not None  # coefficients_for has just set them
+                m_c_model = cal_masses.m_c
             if not np.all((0.0 <= f_i_meas) & (f_i_meas <= 1.0)):
                 raise ModelInputError("F_i", float(np.min(f_i_meas)), "intake O2 mass fraction must be in [0, 1]")
             if y_model is None:  # the daemon's model start: the steady state of the measured signals
@@ -636,8 +641,10 @@ def simulate_seeds(scn: Scenario, seeds: list[int], cycles: int | None = None,
                 a_pole = _lag_pole(cm.sensor_lag_s, 120.0 / mspd[k])
                 y_model = mf_e + 0.0 * f_i_meas
                 a_buf = [y_model.copy() for _ in range(a_delay)]
+            assert mf_c is not None and mf_e is not None  # set with y_model (above)
             if np.any(m_c_model * mf_c < LAMBDA_S * mf):
-                raise ModelInputError("m_f", mf, "rich mixture: m_c F_c < lambda_s m_f (combustion model needs O2 excess)")
+                raise ModelInputError("m_f", mf,
+                                      "rich mixture: m_c F_c < lambda_s m_f (combustion model needs O2 excess)")
             d1, d2, d3, d4, d5, d6, d7 = cc
             mf_c, mf_e = d1 * mf_c + d2 * mf_e + d3 * f_i_meas + d4 * mf, d5 * mf_c + d6 * mf_e + d7 * mf
         out_theta[:, k] = theta
@@ -654,6 +661,7 @@ def simulate_seeds(scn: Scenario, seeds: list[int], cycles: int | None = None,
         m_y = m_pole * m_y + (1.0 - m_pole) * x if m_pole else x
         meas_out = m_y + ls.bias + lam_noise[k + 1]
         if y_model is not None:
+            assert mf_e is not None  # set with y_model
             x = mf_e
             if a_delay:
                 a_buf.append(x)
@@ -691,14 +699,14 @@ def point_criterion(scn: Scenario, point: int = 0, gains: tuple[float, float] | 
     cal = scn.learning
     if gains is None:
         gains = cal.gains if cal.gains != "auto" else _auto_gains(scn, point)
-    l, k = gains
+    gain_l, k = gains
     c = point_coefficients(scn, point)
     theta_star = expected_theta(scn, point)
     gamma = p.desired_fuel_mg * MG / theta_star
     sensor = assumed_sensor(scn, point)
     lead = cal.resolved_lead(sensor.delay_cycles if sensor else 0)
-    res = evaluate(c, gamma, l, k, lead, sensor)
-    info = {"point": point, "speed_rpm": p.speed_rpm, "gains": [l, k], "lead": lead,
+    res = evaluate(c, gamma, gain_l, k, lead, sensor)
+    info = {"point": point, "speed_rpm": p.speed_rpm, "gains": [gain_l, k], "lead": lead,
             "theta_expected": theta_star, "gamma_mg": gamma / MG}
     if with_region:
         info["region"] = admissible_ranges(c, gamma, lead, sensor)

@@ -115,7 +115,7 @@ def test_sigterm_ends_follow_cleanly(tmp_path, rows):
 
 
 def test_follow_waits_for_a_record_that_appears_later(tmp_path, rows):
-    csv, png = tmp_path / "later.csv", tmp_path / "later.png"
+    csv = tmp_path / "later.csv"
     drawn = []
     stop = threading.Event()
 

@@ -1,4 +1,5 @@
-"""The ECU simulator's fault-injection specs (--mute, --xcp-mute): parsed in the library, refused with the option named."""
+"""The ECU simulator's fault-injection specs (--mute, --xcp-mute): parsed in the library, refused with the
+option named."""
 
 from __future__ import annotations
 
