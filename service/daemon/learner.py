@@ -15,10 +15,12 @@ import logging
 import math
 import threading
 from dataclasses import dataclass, replace
+from typing import Any
 
+from railcal.codec.status import Freeze
 from railcal.config import DaemonConfig
 from railcal.daemon.assembler import CycleSample
-from railcal.daemon.guard import Freeze, SteadyDetector, WarmUp
+from railcal.daemon.guard import SteadyDetector, WarmUp
 from railcal.errors import ModelInputError
 from railcal.numerics.adaptation import CorrectionDiagnostic, OverrunAdapter
 from railcal.numerics.cells import cell_index
@@ -26,7 +28,8 @@ from railcal.numerics.criterion import SensorDynamics
 from railcal.numerics.eilc import Eilc
 from railcal.numerics.o2model import O2Model, coefficients, gas_masses, lambda_to_o2
 from railcal.numerics.plant import SensorModel
-from railcal.numerics.tuning import design_gains
+from railcal.numerics.timebase import cycle_time_s, lag_pole
+from railcal.numerics.tuning import design_for_fuel
 
 log = logging.getLogger("railcal.learner")
 
@@ -94,7 +97,12 @@ class Learner:
         self.pred: SensorModel | None = None
         self.model_rejections = 0
         self.last_model_error: str | None = None
+        self.model_rejected = False
+        """the O2 model refused the inputs of the latest cycle (``Freeze.MODEL_REJECTS`` on the next)"""
+        self._rejected_quantity: str | None = None
         self.external_freeze = 0
+        self.resets = 0
+        """learning resets (:meth:`reset_learning`) in this process"""
         self.cycles = 0
         self.last: CycleResult | None = None
 
@@ -126,17 +134,18 @@ class Learner:
         if any(k not in v for k in needed) or v["fuel_desired"] <= 0:
             return
         lc, m = self.cfg.learning, self.cfg.model
-        theta = self.eilc(cell).mean_theta()
 
         def work() -> None:
             try:
                 c = coefficients(gas_masses(self.geom, v["intake_pressure"], v["intake_temp"], v["exhaust_pressure"],
                                             v["exhaust_temp"], v["engine_speed"], self.eta_v),
                                  v["fuel_desired"], lc.closure, self.geom.exhaust_events_per_step)
-                pole = math.exp(-(120.0 / v["engine_speed"]) / m.sensor_lag_s) if m.sensor_lag_s > 0 else 0.0
+                pole = lag_pole(m.sensor_lag_s, cycle_time_s(v["engine_speed"]))
                 sensor = SensorDynamics(m.sensor_delay_cycles, pole) if (m.sensor_delay_cycles or pole) else None
-                d = design_gains(c, v["fuel_desired"] / theta, lc.cycles_per_iteration, self.settings.lead,
-                                 lc.o2_noise_sigma, lc.fuel_noise_budget_mg * 1e-6, sensor)
+                # the one gain rule (railcal.numerics.tuning.design_gamma): the same gains as tune and
+                # the offline gains = "auto" for the same operating point
+                d = design_for_fuel(c, v["fuel_desired"], lc.cycles_per_iteration, self.settings.lead,
+                                    lc.o2_noise_sigma, lc.fuel_noise_budget_mg * 1e-6, sensor)
                 self._designed[cell] = (d.learning_gain, d.compensation_gain)
                 log.info("auto gains", extra={"cell": cell, "L": d.learning_gain, "K": d.compensation_gain,
                                               "max_rho": round(d.max_rho, 4), "cycles_to_1pct": d.cycles_to_1pct,
@@ -165,6 +174,36 @@ class Learner:
     def theta(self) -> float:
         """theta currently in force (held value when frozen; 1.0 before anything was learned)."""
         return self.last.theta if self.last else self.eilc(self.cell).theta
+
+    def set_lead(self, lead: int) -> int:
+        """Change the error lead of eq (39) in every cell (``lead = "auto"`` following the measured
+        actuation delay); clamped to 1..N. The stored errors stay: the lead only chooses which of
+        them drives the update. Returns the lead now in force."""
+        lead = min(max(int(lead), 1), self.settings.cycles_per_iteration)
+        self.settings = replace(self.settings, lead=lead)
+        for e in self.cells.values():
+            e.s = replace(e.s, lead=lead)
+        return lead
+
+    def reset_learning(self) -> dict[int, float]:
+        """Back to the default: every cell's pattern to theta = 1, the O2 offsets to 0, the
+        diagnostic cleared, and the warm-up of a fresh start (``guard.activation_cycles``). The
+        model, the cell and the auto-gain designs are kept (they are not learned corrections).
+
+        :returns: the learned mean theta per cell before the reset.
+        """
+        before = {c: e.mean_theta() for c, e in self.cells.items()}
+        self.cells.clear()
+        if self.adapter is not None:
+            self.adapter.exhaust_offset = self.adapter.intake_offset = 0.0
+            self.adapter.implausible = False
+        if self.diag is not None:
+            self.diag.clear()
+        self.warmup = WarmUp(self.cfg.guard)
+        self.steady.reset()
+        self.last = None
+        self.resets += 1
+        return before
 
     def restart_after_gap(self) -> None:
         """After a bus outage: the model restarts from its steady state, steadiness and warm-up
@@ -227,6 +266,8 @@ class Learner:
         pred = self.pred.clean_output if (self.pred is not None and self.model_valid) else None
         if pred is not None and fe_meas is not None and not (freeze & Freeze.STALE):
             error = fe_meas - pred
+        if self.model_rejected:
+            freeze |= Freeze.MODEL_REJECTS  # every signal may be fresh: the model refused their values
         if error is None:
             freeze |= Freeze.STALE if not freeze else 0
 
@@ -254,7 +295,8 @@ class Learner:
         if skip:
             recorded = None
         theta = eilc.step(recorded, learn=learn)
-        if learn and self.diag is not None and self.diag.update(theta, eilc.mean_theta()):
+        if learn and self.diag is not None and not self.diag.active and self.diag.update(theta, eilc.mean_theta(),
+                                                                                         self.cell):
             log.error("diagnostic: implausible correction, learning frozen",
                       extra={"reason": self.diag.reason, "cell": self.cell})
 
@@ -283,12 +325,31 @@ class Learner:
                 if not (0.0 <= self.model.f_e <= 1.0 and math.isfinite(self.model.f_c)):
                     raise ModelInputError("F_e", self.model.f_e, "fixed point outside [0, 1]")
                 m = self.cfg.model
-                pole = math.exp(-(120.0 / args[4]) / m.sensor_lag_s) if m.sensor_lag_s > 0 else 0.0
+                pole = lag_pole(m.sensor_lag_s, cycle_time_s(args[4]))
                 self.pred = SensorModel(self.model.f_e, m.sensor_delay_cycles, pole)
             f_e = self.model.step(*args, f_i, m_f)
             self.pred.update(f_e)  # type: ignore[union-attr]
             self.model_valid = True
+            self.model_rejected = False
         except ModelInputError as exc:
             self.model_valid = False
+            self.model_rejected = True
             self.model_rejections += 1
             self.last_model_error = str(exc)
+            if exc.quantity != self._rejected_quantity or self.model_rejections % 1000 == 1:
+                # a mapping mistake (gauge boost pressure without relative = true, a wrong unit) shows here
+                log.warning("O2 model rejects the cycle's inputs; learning frozen (model_rejects)",
+                            extra={"quantity": exc.quantity, "value": _loggable(exc.value), "reason": exc.reason,
+                                   "rejections": self.model_rejections, "inputs": {
+                                       k: _loggable(v[k]) for k in MODEL_INPUTS if k in v}})
+            self._rejected_quantity = exc.quantity
+
+
+def _loggable(v: Any) -> Any:
+    """A rejected value for the log: floats to 6 significant digits, anything else as is."""
+    if isinstance(v, float):
+        return float(f"{v:.6g}")
+    try:
+        return float(f"{float(v):.6g}")  # numpy scalars
+    except (TypeError, ValueError):
+        return str(v)

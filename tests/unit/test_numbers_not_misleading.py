@@ -12,10 +12,17 @@ from typer.testing import CliRunner
 
 from railcal.cli.app import app
 from railcal.numerics.criterion import evaluate
-from railcal.numerics.tuning import DESIGN_THETA, design_for_fuel, design_gamma, design_gains
+from railcal.numerics.tuning import DESIGN_THETA, design_for_fuel, design_gains, design_gamma
 from railcal.scenario import load_scenario
-from railcal.sim.offline import (MG, assumed_sensor, design_for_point, expected_theta, point_coefficients,
-                                 simulate_full, summarise)
+from railcal.sim.offline import (
+    MG,
+    assumed_sensor,
+    design_for_point,
+    expected_theta,
+    point_coefficients,
+    simulate_full,
+    summarise,
+)
 from railcal.sim.report import apply_overrides, fuel_rows, theta_figures
 
 runner = CliRunner()
@@ -105,7 +112,7 @@ def test_case2_overrun_diagnostic_names_its_reason():
     scn = load_scenario("case2-overrun")
     _, s = summarise(scn, ensemble=0)
     assert s["diagnostic_cycle"] >= 0
-    assert "learned injector correction" in s["diagnostic_reason"]
+    assert "learned theta" in s["diagnostic_reason"] and "plausible band" in s["diagnostic_reason"]
     assert s["diagnostic_cleared_cycle"] > s["diagnostic_cycle"]
     res = runner.invoke(app, ["simulate", "-s", "case2-overrun", "--ensemble", "0"])
     assert res.exit_code == 0, res.output
