@@ -183,6 +183,7 @@ class MonitorState:
             if ch is None:
                 continue
             spec = cfg.inputs[name]
+            # an input with a codec channel is a message+signal input: its message is set (input_source)
             msg = self.codec.dbcs.message(spec.message, spec.dbc)  # type: ignore[arg-type]
             sig = msg.get_signal_by_name(ch.signal)
             self.inputs[name] = InputView(name, msg.name, ch.signal, spec.unit or sig.unit or "",

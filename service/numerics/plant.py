@@ -132,8 +132,10 @@ class EnginePlant:
     def initialise(self, p_i: float, t_i: float, p_e: float, t_e: float, speed_rpm: float, eta_v: float,
                    egr: float, m_f: float) -> None:
         """Start at the steady state for fuel ``m_f`` with F_i at its EGR steady state."""
-        masses = self.o2.coefficients_for(p_i, t_i, p_e, t_e, speed_rpm, eta_v, m_f) and self.o2.masses
-        self.f_i = egr_steady_intake_o2(egr, masses.m_ic, m_f)  # type: ignore[union-attr]
+        self.o2.coefficients_for(p_i, t_i, p_e, t_e, speed_rpm, eta_v, m_f)
+        masses = self.o2.masses
+        assert masses is not None  # coefficients_for has just set them
+        self.f_i = egr_steady_intake_o2(egr, masses.m_ic, m_f)
         self.o2.reset_to_fixed_point(p_i, t_i, p_e, t_e, speed_rpm, eta_v, self.f_i, m_f)
 
     def delivered_fuel(self, et_s: float, t0_s: float, cycle_s: float) -> float:
@@ -151,7 +153,9 @@ class EnginePlant:
         f_e_old = self.o2.f_e
         f_e = self.o2.step(p_i, t_i, p_e, t_e, speed_rpm, eta_v, self.f_i, m_f)
         if egr:
-            m_ic = self.o2.masses.m_ic  # type: ignore[union-attr]
+            masses = self.o2.masses
+            assert masses is not None  # O2Model.step has just set them
+            m_ic = masses.m_ic
             f_in = (1.0 - egr) * Y_O2_AIR + egr * f_e_old
             m_im = p_i * self.geom.intake_manifold_volume_m3 / (R_AIR * t_i)
             a_im = math.exp(-self.geom.n_cyl * m_ic / m_im)
