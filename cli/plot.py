@@ -7,13 +7,22 @@ from __future__ import annotations
 
 import threading
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated
 
 import numpy as np
 import typer
 
-from railcal.cli.common import (JsonFile, JsonFlag, boundary, check_plot_path, err_console, json_text, print_json, reading,
-                                save_json)
+from railcal.cli.common import (
+    JsonFile,
+    JsonFlag,
+    boundary,
+    check_plot_path,
+    err_console,
+    json_text,
+    print_json,
+    reading,
+    save_json,
+)
 from railcal.diag.replay import load_run_csv
 from railcal.fileio import StagedOutputs
 from railcal.sim.plot import follow as follow_record
@@ -35,7 +44,7 @@ def command(
                                                  "ecu-sim or the daemon's [record] cycles_csv")],
     output: Annotated[Path, typer.Option("--output", "-o", help="image to write: PNG, or by suffix .svg, .pdf, ... "
                                                                 "(no suffix: PNG under exactly that name)")],
-    title: Annotated[Optional[str], typer.Option(help="figure title (default: the CSV's name)")] = None,
+    title: Annotated[str | None, typer.Option(help="figure title (default: the CSV's name)")] = None,
     json_flag: JsonFlag = False,
     json_file: JsonFile = None,
     follow: Annotated[bool, typer.Option("--follow", "-f", help="redraw while the record grows, until Ctrl-C "
@@ -116,8 +125,8 @@ def _draw(run_csv: Path, output: Path, fmt: str, title: str | None, json_file: P
     info = {"csv": str(run_csv), "image": str(output), "format": fmt, "rows": int(len(a["cycle"])), "fuel": label,
             "activation": activation}
     with StagedOutputs(output, json_file) as out:
-        out.write(output, lambda p: plot_arrays(a["cycle"], a["desired_mg"], a["fuel_mg"], a["theta"], a["fe_predicted"],
-                                                a["fe_measured"], p, title, activation, actual_label=label,
-                                                fe_true=a["fe_true"]))
+        out.write(output, lambda p: plot_arrays(a["cycle"], a["desired_mg"], a["fuel_mg"], a["theta"],
+                                                a["fe_predicted"], a["fe_measured"], p, title, activation,
+                                                actual_label=label, fe_true=a["fe_true"]))
         out.write_text(json_file, json_text(info))
     return info

@@ -6,12 +6,23 @@ daemon): the same C, lead and gamma rule (:func:`railcal.numerics.tuning.design_
 
 from __future__ import annotations
 
-from typing import Annotated, Optional
+from typing import Annotated, Any
 
 import typer
 
-from railcal.cli.common import (EXIT_FAIL, JsonFile, JsonFlag, boundary, console, fail, load_scenario_arg, parse_gains,
-                                print_json, save_json, summary_table)
+from railcal.cli.common import (
+    EXIT_FAIL,
+    JsonFile,
+    JsonFlag,
+    boundary,
+    console,
+    fail,
+    load_scenario_arg,
+    parse_gains,
+    print_json,
+    save_json,
+    summary_table,
+)
 from railcal.numerics.criterion import evaluate
 from railcal.numerics.tuning import DESIGN_THETA, design_gamma, noise_rms, step_cycles
 from railcal.sim.offline import MG, assumed_sensor, design_for_point, expected_theta, point_coefficients
@@ -24,7 +35,7 @@ def command(
     point: Annotated[int, typer.Option(min=0, help="operating point of the scenario")] = 0,
     o2_noise: Annotated[float, typer.Option(min=0, max=0.05, help="O2 sensor noise sigma (mass fraction)")] = 0.001,
     budget_mg: Annotated[float, typer.Option(min=0.001, help="cycle-mean fuel RMS budget, mg")] = 0.25,
-    check: Annotated[Optional[str], typer.Option(help="'L,K': evaluate these gains instead of designing")] = None,
+    check: Annotated[str | None, typer.Option(help="'L,K': evaluate these gains instead of designing")] = None,
     json_flag: JsonFlag = False,
     json_file: JsonFile = None,
 ) -> None:
@@ -44,12 +55,14 @@ def command(
         g = parse_gains(check, "--check")
         if g == "auto" or g is None:
             fail("--check takes 'L,K'")
-        l, k = g
-        res = evaluate(c, gamma, l, k, lead, sensor)
-        out = {"L": l, "K": k, "max_rho": res.max_rho, "margin": res.margin, "inner_loop_stable": res.inner_loop_stable,
-               "criterion_holds": res.holds,
-               "expected_cycles_to_1pct": step_cycles(c, gamma, l, k, cal.cycles_per_iteration, lead, sensor),
-               "expected_fuel_rms_mg": noise_rms(c, gamma, l, k, cal.cycles_per_iteration, lead, o2_noise, sensor) / MG}
+        gain_l, k = g
+        res = evaluate(c, gamma, gain_l, k, lead, sensor)
+        n = cal.cycles_per_iteration
+        out: dict[str, Any] = {
+            "L": gain_l, "K": k, "max_rho": res.max_rho, "margin": res.margin,
+            "inner_loop_stable": res.inner_loop_stable, "criterion_holds": res.holds,
+            "expected_cycles_to_1pct": step_cycles(c, gamma, gain_l, k, n, lead, sensor),
+            "expected_fuel_rms_mg": noise_rms(c, gamma, gain_l, k, n, lead, o2_noise, sensor) / MG}
         ok = res.holds and out["expected_fuel_rms_mg"] <= budget_mg
     else:
         try:
@@ -78,7 +91,8 @@ def command(
                  f"({'holds' if out['criterion_holds_at_expected_theta'] else 'VIOLATED'})"),
                 ("inner loop", "stable" if out["inner_loop_stable"] else "UNSTABLE"),
                 ("expected cycles to 1 % (10 % step)", cycles_text(out["expected_cycles_to_1pct"])),
-                (f"expected fuel RMS at sigma {o2_noise:g}", f"{out['expected_fuel_rms_mg']:.3f} mg (budget {budget_mg:g})")]
+                (f"expected fuel RMS at sigma {o2_noise:g}",
+                 f"{out['expected_fuel_rms_mg']:.3f} mg (budget {budget_mg:g})")]
         if "admissible" in out:
             rows.append(("admissible / candidates", f"{out['admissible']} / {out['candidates']}"))
         title = f"{'check' if check else 'tune'} {scn.name} point {point}"
