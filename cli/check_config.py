@@ -7,8 +7,16 @@ from typing import Annotated
 
 import typer
 
-from railcal.cli.common import (JsonFile, JsonFlag, boundary, console, load_daemon_config, print_json, railcal_version,
-                                save_json)
+from railcal.cli.common import (
+    JsonFile,
+    JsonFlag,
+    boundary,
+    console,
+    load_daemon_config,
+    print_json,
+    railcal_version,
+    save_json,
+)
 from railcal.daemon.preflight import preflight
 from railcal.tomltext import dumps as toml_text
 
@@ -80,6 +88,7 @@ def command(
         console.print("  criterion (54')    gains 'auto': designed per cell at run time")
     elif crit["points_checked"]:
         console.print(f"  criterion (54')    {'holds' if crit['holds'] else 'VIOLATED (allowed)'} at "
-                      f"{crit['points_checked']} operating points, worst max rho {crit['worst_max_rho'] or float('inf'):.4f} "
+                      f"{crit['points_checked']} operating points, worst max rho "
+                      f"{crit['worst_max_rho'] or float('inf'):.4f} "
                       f"(margin {crit['worst_margin']:+.4f}) at {crit['worst_point']['speed_rpm']:g} rpm, "
                       f"{crit['worst_point']['fuel_mg']:.3g} mg")

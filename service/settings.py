@@ -18,8 +18,16 @@ import typing
 from pathlib import Path
 from typing import Annotated, Any, Literal, TypeVar
 
-from pydantic import (AfterValidator, BaseModel, ConfigDict, Field, ValidationError, ValidationInfo, field_validator,
-                      model_validator)
+from pydantic import (
+    AfterValidator,
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    ValidationInfo,
+    field_validator,
+    model_validator,
+)
 
 from railcal.errors import ConfigError
 from railcal.numerics.cells import cell_index
@@ -243,7 +251,8 @@ class CellsSection(Strict):
     def _size(self) -> "CellsSection":
         if self.count > MAX_CELLS:
             raise ValueError(f"{len(self.speed_edges_rpm) + 1} x {len(self.fuel_edges_mg) + 1} = {self.count} cells: "
-                             f"at most {MAX_CELLS} (RC_Theta.Cell is 8 bits; each cell's pattern is saved in the state)")
+                             f"at most {MAX_CELLS} (RC_Theta.Cell is 8 bits; each cell's pattern is saved in the "
+                             "state)")
         return self
 
     @property

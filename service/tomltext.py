@@ -44,7 +44,9 @@ def value(v: Any) -> str:
     if isinstance(v, (list, tuple)):
         return "[" + ", ".join(value(x) for x in v if x is not None) + "]"
     if isinstance(v, dict):
-        return "{ " + ", ".join(f"{key(str(k))} = {value(x)}" for k, x in v.items() if x is not None) + " }" if v else "{}"
+        if not v:
+            return "{}"
+        return "{ " + ", ".join(f"{key(str(k))} = {value(x)}" for k, x in v.items() if x is not None) + " }"
     raise TypeError(f"no TOML form for {type(v).__name__}")
 
 

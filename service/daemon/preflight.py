@@ -84,12 +84,14 @@ def preflight(cfg: DaemonConfig, base_dir: Path | None = None, source: str | Non
     crit = criterion_check(cfg, codec.fixed) if not errors else None
     crit_warnings: list[str] = []
     if crit is not None and not crit.holds:
-        (crit_warnings if lc.allow_outside_criterion else errors).append(crit.violation_text(lc.allow_outside_criterion))
+        allowed = lc.allow_outside_criterion
+        (crit_warnings if allowed else errors).append(crit.violation_text(allowed))
     elif crit is not None and crit.near_edge:
         crit_warnings.append(crit.edge_text())
     elif crit is not None and not crit.points:
-        crit_warnings.append(f"learning.gains: criterion (54') not checked: none of the {crit.skipped} operating points "
-                             "per cell is one where the O2 model is valid and learning can run (fixed MAP too low?)")
+        crit_warnings.append(f"learning.gains: criterion (54') not checked: none of the {crit.skipped} operating "
+                             "points per cell is one where the O2 model is valid and learning can run "
+                             "(fixed MAP too low?)")
     a2l, xcp_inputs = None, {}
     if out.xcp is not None and (out.route == "xcp" or any(s.a2l_measurement for s in cfg.inputs.values())):
         from railcal.xcp.settings import check_xcp_config, load_a2l
@@ -145,7 +147,8 @@ class CheckPoint:
     lambda_: float
 
     def text(self) -> str:
-        return (f"cell {self.cell}: {self.speed_rpm:g} rpm, {self.fuel_mg:.3g} mg, MAP {self.intake_pressure_pa / 1e3:.0f} kPa, "
+        return (f"cell {self.cell}: {self.speed_rpm:g} rpm, {self.fuel_mg:.3g} mg, "
+                f"MAP {self.intake_pressure_pa / 1e3:.0f} kPa, "
                 f"lambda {self.lambda_:.2f}")
 
 
@@ -274,8 +277,8 @@ def check_points(cfg: DaemonConfig, fixed: dict[str, float]) -> tuple[list[tuple
                     except ModelInputError:
                         skipped += 1
                         continue
-                    out.append((CheckPoint(cell, speed, fuel, p_i, state["intake_temp"], p_e, state["exhaust_temp"], lam),
-                                m))
+                    point = CheckPoint(cell, speed, fuel, p_i, state["intake_temp"], p_e, state["exhaust_temp"], lam)
+                    out.append((point, m))
     return out, skipped
 
 
@@ -286,12 +289,13 @@ def criterion_check(cfg: DaemonConfig, fixed: dict[str, float] | None = None) ->
     point's speed (SPEC 6.7), as ``railcal criterion`` evaluates a scenario's points.
 
     :param fixed: SI values of the fixed inputs (:attr:`railcal.codec.inputs.InputCodec.fixed`).
-    :returns: None for ``gains = "auto"`` (designed per cell with a margin, :func:`railcal.numerics.tuning.design_gains`).
+    :returns: None for ``gains = "auto"`` (designed per cell with a margin,
+        :func:`railcal.numerics.tuning.design_gains`).
     """
     lc, mdl = cfg.learning, cfg.model
     if lc.gains == "auto":
         return None
-    l, k = lc.gains
+    gain_l, k = lc.gains
     lead = lc.resolved_lead(mdl.sensor_delay_cycles)
     points, skipped = check_points(cfg, fixed or {})
     results = []
@@ -304,11 +308,11 @@ def criterion_check(cfg: DaemonConfig, fixed: dict[str, float] | None = None) ->
         pole = math.exp(-(120.0 / p.speed_rpm) / mdl.sensor_lag_s) if mdl.sensor_lag_s > 0 else 0.0
         sensor = SensorDynamics(mdl.sensor_delay_cycles, pole) if (mdl.sensor_delay_cycles or pole) else None
         gamma = p.fuel_mg * 1e-6
-        res = evaluate(c, gamma, l, k, lead, sensor)
-        edge = max(CriterionCheck._rho(evaluate(c, gamma * f, l, k, lead, sensor, points=801))
+        res = evaluate(c, gamma, gain_l, k, lead, sensor)
+        edge = max(CriterionCheck._rho(evaluate(c, gamma * f, gain_l, k, lead, sensor, points=801))
                    for f in (EDGE_LOOP_GAIN, 1.0 / EDGE_LOOP_GAIN))
         results.append((p, res, edge))
-    return CriterionCheck((l, k), lead, results, skipped)
+    return CriterionCheck((gain_l, k), lead, results, skipped)
 
 
 def _unwritable(directory: Path) -> str | None:
