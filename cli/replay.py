@@ -29,6 +29,8 @@ def command(
 
     The delivered fuel is not on the bus: it is ESTIMATED from the O2 error,
     m_est = m_des - e (m_ic + m_f)/lambda_s (SPEC 7), and the summary says so (fuel_is_estimate).
+    Inputs read over XCP come from the log's XCP frames (the daemon records them): the DAQ setup and
+    packets are decoded with the A2L; a log without them says so (``xcp_problem``).
     Exit 2 if the log cannot be read; 1 if it holds no engine cycle for this configuration, or if
     it breaks off early (what it holds is replayed, a warning says why, the JSON has
     ``truncated: true``).
@@ -41,7 +43,7 @@ def command(
         summary["truncated"] = rp.truncated is not None
         if not summary["learning_cycles"]:
             summary["activation_cycle"] = None  # never
-        out.write(csv_out, lambda p: write_csv(rp.rows, p))
+        out.write(csv_out, lambda p: write_csv(rp.rows, p, rp.t0))  # the one cycle-record writer (railcal.diag.records)
         if plot and rp.rows:
             from railcal.sim.plot import plot_arrays
 
@@ -55,6 +57,8 @@ def command(
         print_json(summary)
     elif not quiet and summary["cycles"]:
         console.print(summary_table(f"replay {log.name}: {summary['cycles']} cycles", _rows(summary)))
+    if summary.get("xcp_problem"):
+        warn(f"{log}: {summary['xcp_problem']}")
     if rp.truncated:
         warn(f"{log}: the log ends early ({rp.truncated}); replayed the {summary['frames']} frames before that")
     if not summary["cycles"]:

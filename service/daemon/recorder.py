@@ -9,11 +9,17 @@
   CSV, handed to the OS every 0.5 s (a kill loses at most that much of it). It is
   continued across restarts (``time_s`` keeps counting from the file's start) and moved to
   ``name.N.csv`` past ``max_bytes``; an existing file of another layout is moved aside first.
+
+On the XCP route (or with inputs read over XCP) the XCP frames do not reach the daemon's bus: the
+master has a bus of its own (:mod:`railcal.xcp.master`). :meth:`Recorder.attach_xcp` records them
+too (the master's commands and the slave's responses and DAQ packets, from the master's threads),
+so ``railcal replay`` of the log reproduces the XCP inputs (:mod:`railcal.xcp.daqlog`).
 """
 
 from __future__ import annotations
 
 import logging
+import threading
 
 import can
 
@@ -43,6 +49,9 @@ class Recorder:
         self.frames: can.Listener | SegmentedMF4Log | None = None
         self.cycles: RecordWriter | None = None
         self._t0: float | None = None
+        self._lock = threading.Lock()  # the daemon's receive thread and the XCP master's threads
+        self.xcp_frames = 0
+        self._closed = False
         if cfg.frames is not None:
             cfg.frames.parent.mkdir(parents=True, exist_ok=True)
             if is_mf4(cfg.frames):
@@ -56,7 +65,18 @@ class Recorder:
 
     def frame(self, msg: can.Message) -> None:
         if self.frames is not None:
-            self.frames.on_message_received(msg)
+            with self._lock:
+                if not self._closed:
+                    self.frames.on_message_received(msg)
+
+    def attach_xcp(self, session) -> None:
+        """Record the frames of an XCP session (:class:`railcal.xcp.route.XcpSession`) with the others."""
+        if self.frames is not None:
+            session.frame_tap = self._xcp_frame
+
+    def _xcp_frame(self, msg: can.Message) -> None:
+        self.xcp_frames += 1
+        self.frame(msg)
 
     def cycle(self, res: CycleResult, sample: CycleSample) -> None:
         if self.cycles is None:
@@ -69,6 +89,8 @@ class Recorder:
 
     def close(self) -> None:
         if self.frames is not None:
-            self.frames.stop()
+            with self._lock:
+                self._closed = True
+                self.frames.stop()
         if self.cycles is not None:
             self.cycles.close()

@@ -17,6 +17,14 @@ from that later error (the last 1 + delay cycles of a log have none). The estima
 lambda sensor's noise and any model error (on paper case 1 it reads about 0.1 mg, 0.5 %, high
 against the simulator's truth); the summary says it is one (``fuel_is_estimate: true``).
 
+Inputs read over XCP (``a2l_measurement``) come from the log's XCP frames, which the daemon records
+with the others (:meth:`railcal.daemon.recorder.Recorder.attach_xcp`): the master's DAQ setup and
+the slave's DAQ packets (or its answers to polls) are decoded with the A2L
+(:class:`railcal.xcp.daqlog.XcpLogDecoder`) and fed through the daemon's own checks
+(:class:`railcal.xcp.source.XcpSource`) at the frames' timestamps. A log without them (or whose
+DAQ setup came before the recording began) cannot give those inputs; ``Replayer.xcp_problem`` and
+the summary's ``xcp_problem`` say so.
+
 If the log also holds the running daemon's own ``RC_Theta`` frames, the theta it sent for each
 cycle is compared with the replayed one (``live_theta_max_diff``): a replay of the daemon's own
 input must reproduce it to the frame resolution.
@@ -41,6 +49,7 @@ from railcal.daemon.assembler import CycleSample
 from railcal.daemon.chain import InputChain
 from railcal.daemon.learner import CycleResult, Learner
 from railcal.diag import DaemonFrames
+from railcal.diag.mf4 import is_mf4, require_mdf
 from railcal.diag.records import epoch_or_none, read_record, write_record
 from railcal.errors import ConfigError
 from railcal.numerics.constants import LAMBDA_S
@@ -96,7 +105,12 @@ class Replayer:
         self.learner: Learner = self.chain.learner  # type: ignore[assignment]
         self.lag = 1 + cfg.model.sensor_delay_cycles
         """cycles from an injection to the O2 error it causes (eq 39's 'n+1' plus the sensor delay)"""
-        self.live = DaemonFrames.from_config(cfg, self.codec.dbcs)
+        self.live = DaemonFrames.from_config(cfg, self.codec.dbcs, base_dir=base_dir)
+        self.xcp_source = None
+        self.xcp_log = None
+        self._xcp_ids: set[tuple[int, bool]] = set()
+        if any(getattr(spec, "a2l_measurement", None) for spec in cfg.inputs.values()):
+            self._xcp_inputs(cfg, base_dir)
         self.rows: list[ReplayRow] = []
         self.frames = 0
         self.error_frames = 0
@@ -105,6 +119,34 @@ class Replayer:
         self.last_masses_m_ic: float | None = None
         self.truncated: str | None = None
         """why reading stopped early (a damaged log), if it did"""
+
+    def _xcp_inputs(self, cfg: DaemonConfig, base_dir: Path | None) -> None:
+        from railcal.xcp.daqlog import XcpLogDecoder
+        from railcal.xcp.settings import load_a2l
+        from railcal.xcp.source import XcpSource, xcp_inputs
+
+        if cfg.output.xcp is None:
+            raise ConfigError("inputs read over XCP (a2l_measurement) need [output.xcp] (the ECU's A2L)")
+        a2l = load_a2l(cfg.output.xcp, base_dir)
+        inputs = xcp_inputs(cfg.inputs, a2l)
+        self.xcp_source = XcpSource(None, inputs)
+        self.xcp_source.attach(self.chain)
+        self.xcp_log = XcpLogDecoder(a2l, [i.measurement for i in inputs.values()])
+        self._xcp_ids = self.xcp_log.ids()
+
+    @property
+    def xcp_problem(self) -> str | None:
+        """Why the inputs read over XCP could not (all) be reproduced from the log, or None."""
+        if self.xcp_log is None:
+            return None
+        names = ", ".join(sorted(self.xcp_source.inputs))  # type: ignore[union-attr]
+        st = self.xcp_log.stats
+        if not st.samples:
+            ids = " / ".join(f"0x{i:X}" for i, _ in sorted(self._xcp_ids))
+            if not st.daq_packets:
+                return (f"the log holds no XCP samples (CAN IDs {ids}): it was recorded without the XCP frames, "
+                        f"so the inputs read over XCP ({names}) cannot be replayed")
+        return self.xcp_log.problem()
 
     # -- per frame ---------------------------------------------------------------------------------
     def feed(self, msg: can.Message) -> None:
@@ -117,6 +159,14 @@ class Replayer:
         if msg.is_error_frame:
             self.error_frames += 1
             return
+        if (msg.arbitration_id, msg.is_extended_id) in self._xcp_ids:
+            sample = self.xcp_log.feed(msg)  # type: ignore[union-attr]
+            if sample is not None:
+                self.xcp_source.push(sample[0], sample[1], t)  # type: ignore[union-attr]
+                self.xcp_source.drain(self.chain)  # type: ignore[union-attr]
+                self.chain.tick(t)
+            if self.live.kind(msg) is None:  # not also the theta route's read-back
+                return
         if self.live.kind(msg) is not None:  # the daemon's own output: compared, never learned from
             if self.live.feed(msg) == "theta" and self.rows:
                 self._live_theta(self.live.theta)  # type: ignore[arg-type]
@@ -202,6 +252,12 @@ class Replayer:
             "live_theta_final": self.live.theta.theta if self.live.theta else None,
             "live_theta_max_diff": float(np.max(np.abs(live[seen] - theta[seen]))) if seen.any() else None,
         })
+        if self.xcp_log is not None:
+            st = self.xcp_log.stats
+            s.update({"xcp_setups": st.setups, "xcp_daq_packets": st.daq_packets,
+                      "xcp_samples": dict(sorted(st.samples.items())), "xcp_undecodable": st.undecodable,
+                      "xcp_values_fed": self.xcp_source.stats.values_fed,  # type: ignore[union-attr]
+                      "xcp_problem": self.xcp_problem})
         s["truncated"] = self.truncated is not None
         if self.truncated:
             s["log_truncated"] = self.truncated
@@ -265,13 +321,16 @@ def _unreadable(log: Path, exc: BaseException) -> ConfigError:
 def read_log(path: str | Path) -> Iterable[can.Message]:
     """A python-can reader for the log (format by suffix).
 
-    :raises ConfigError: missing, empty or not a file, unknown suffix, or a header no reader understands.
+    :raises ConfigError: missing, empty or not a file, unknown suffix, a header no reader understands,
+        or an ``.mf4`` without the ``railcal[mdf]`` extra.
     """
     p = Path(path)
     if p.is_dir():
         raise ConfigError(f"{p}: is a directory, not a log file")
     if not p.is_file():
         raise ConfigError(f"{p}: log file not found")
+    if is_mf4(p):
+        require_mdf(p)  # python-can reads MF4 through asammdf, the mdf extra: say so, not "unknown format"
     empty = p.stat().st_size == 0
     try:
         reader = can.LogReader(str(p))

@@ -39,6 +39,7 @@ from __future__ import annotations
 import logging
 import sys
 import threading
+import time
 import warnings
 from collections import Counter
 from collections.abc import Callable, Mapping, Sequence
@@ -158,6 +159,46 @@ class _DaqSink(DaqOnlinePolicy):
             log.error("xcp daq sample dropped", extra={"error": f"{type(e).__name__}: {e}"})
 
 
+class _TappedBus:
+    """The master's bus as pyxcp sees it, every frame sent or received also handed to ``owner.frame_tap``
+    (the daemon's frame recording): pyxcp only calls ``send``, ``recv``, ``set_filters``, ``filters``,
+    ``state`` and ``shutdown``, all delegated. Sent frames are stamped with the wall clock (python-can
+    leaves a sent message's timestamp 0) and marked ``is_rx = False``."""
+
+    def __init__(self, bus: can.BusABC, owner: "XcpMaster") -> None:
+        self._bus = bus
+        self._owner = owner
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        self._bus.send(msg, timeout)
+        self._tap(msg, False)
+
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        msg = self._bus.recv(timeout)
+        if msg is not None:
+            self._tap(msg, True)
+        return msg
+
+    def _tap(self, msg: can.Message, rx: bool) -> None:
+        tap = self._owner.frame_tap
+        if tap is None:
+            return
+        copy = can.Message(timestamp=msg.timestamp if rx and msg.timestamp else time.time(),
+                           arbitration_id=msg.arbitration_id, is_extended_id=msg.is_extended_id,
+                           dlc=msg.dlc, data=bytes(msg.data), is_rx=rx,
+                           channel=msg.channel if msg.channel is not None else self._owner.channel)
+        try:
+            tap(copy)
+        except Exception as e:  # a recording problem must not break the link
+            log.error("xcp frame recording failed", extra={"error": f"{type(e).__name__}: {e}"})
+
+    def __getattr__(self, name: str):
+        return getattr(self._bus, name)
+
+    def __str__(self) -> str:
+        return str(self._bus)
+
+
 class XcpMaster:
     """XCP master for one ECU.
 
@@ -201,6 +242,8 @@ class XcpMaster:
         self.protection: dict[str, bool] = {}
         self.slave_byte_order = "little"
         self.max_cto = 8
+        self.frame_tap: Callable[[can.Message], None] | None = None
+        """called with a copy of every frame the master sends or receives (any thread), if set"""
 
     # -- the call wrapper: one place where pyxcp's exceptions become railcal's
 
@@ -256,7 +299,7 @@ class XcpMaster:
             app = build_pyxcp_config(self.a2l, self.timeout_s, self.connect_retries, self.seed_key)
             self._daq = self._make_daq() if self._daq_spec else None
             try:
-                self._xcp = Master("can", config=app, policy=self._daq, transport_layer_interface=self._bus)
+                self._xcp = Master("can", config=app, policy=self._daq, transport_layer_interface=_TappedBus(self._bus, self))
                 self._xcp.__enter__()  # transport.connect(): filters, listener thread
             except Exception as e:
                 self._teardown()

@@ -119,6 +119,8 @@ class XcpSession:
         """errors of the session's own (:data:`SESSION_CODES`), besides the master's by ERR_* name"""
         self.last_error: XcpError | None = None
         self.master = None
+        self.frame_tap: Callable[[can.Message], None] | None = None
+        """every XCP frame sent or received (a copy, from the master's threads), e.g. the daemon's recording"""
         self._clients: list[SessionClient] = []
         self._daq: dict[int, list[str]] = {}
         self._daq_sinks: dict[str, list[Callable[[str, dict[str, float], float], None]]] = {}
@@ -161,8 +163,14 @@ class XcpSession:
                                 connect_retries=s.connect_retries, seed_key=self.seed_key, readback=s.readback,
                                 daq=dict(self._daq) or None, on_daq=self._on_daq if self._daq else None,
                                 bus_kwargs=self.bus_kwargs)
+        self.master.frame_tap = self._tap
         self._thread.start()
         return self
+
+    def _tap(self, msg: can.Message) -> None:
+        tap = self.frame_tap
+        if tap is not None:
+            tap(msg)
 
     def notify(self) -> None:
         """Wake the worker (new work)."""
@@ -565,6 +573,9 @@ class XcpRoute(OutputRoute):
         self._good_in_row = 0
         self._own_errors: Counter = Counter()
         self._closed = False
+        self._echoes: deque[tuple[int, float]] = deque(maxlen=256)
+        self.applied_tolerance = self._applied_tolerance()
+        """largest |theta the ECU holds - theta sent| of a correct write (see :meth:`_applied_tolerance`)"""
         self.session = session
         if session is not None:
             session.attach(self)
@@ -602,6 +613,32 @@ class XcpRoute(OutputRoute):
             self._pending[key] = _Pending(theta, key, cycle_ref, time.time())
         self.session.notify()
         return self.session.connected and not self._write_failed
+
+    def applied_echoes(self) -> list[tuple[int, float]]:
+        """The read-backs since the last call, as ``(cycle reference, theta the ECU holds)`` (the cycle
+        reference the theta was delivered with): on this route the read-back is ``theta_applied``,
+        for :class:`railcal.daemon.applied.AppliedTracker` with :attr:`applied_tolerance`
+        (``tracker.echo(ref, theta, None)``: the read-back cannot tell on time from late)."""
+        out = []
+        while self._echoes:
+            out.append(self._echoes.popleft())
+        return out
+
+    def _applied_tolerance(self) -> float:
+        """The characteristic's resolution (COMPU_METHOD and data type step) over the theta bounds.
+
+        A correct write holds the raw value nearest to the theta sent, within half a step of it; one
+        full step also covers an ECU that rounds the other way. The step is taken at the bounds,
+        the neutral value and 63 points between (a non-linear COMPU_METHOD has no single step)."""
+        lo, hi = (max(self.bounds[0], self.c.lower), min(self.bounds[1], self.c.upper))
+        points = [lo + (hi - lo) * k / 64 for k in range(65)] + [self._neutral]
+        steps = []
+        for p in points:
+            try:
+                steps.append(self.c.resolution(p))
+            except A2lValueError:
+                continue
+        return max(steps) * (1 + 1e-9) if steps else 0.0
 
     def decode(self, msg: can.Message, t: float | None = None) -> ThetaReport | None:
         """The read-back of the characteristic on the bus (theta the ECU holds, ``valid=True``)."""
@@ -742,6 +779,8 @@ class XcpRoute(OutputRoute):
         if back is None:
             return
         self.last_readback, self.last_readback_cell = (float(back), time.time()), job.cell
+        if job.cycle_ref is not None:
+            self._echoes.append((job.cycle_ref, float(back)))
         if self.ref is not None and job.cycle_ref is not None:
             if self._checked_write(master, self.ref, job.cycle_ref % self._ref_modulo, None, job) is None:
                 return
@@ -770,6 +809,8 @@ class XcpRoute(OutputRoute):
             if c is self.c:
                 read = c.decode(e.read[:n]) if len(e.read) >= n else math.nan
                 self.last_readback, self.last_readback_cell = (read, time.time()), cell
+                if job.cycle_ref is not None and math.isfinite(read):
+                    self._echoes.append((job.cycle_ref, read))
             if not self._mismatch:
                 log.error("xcp read-back mismatch; learning frozen",
                           extra={"characteristic": c.name, "cell": cell, "value": value,

@@ -136,7 +136,8 @@ class SourceStats:
 class XcpSource:
     """XCP-mapped inputs into an :class:`railcal.daemon.chain.InputChain` (see the module docstring).
 
-    :param session: the XCP session (not yet started: DAQ lists are registered here).
+    :param session: the XCP session (not yet started: DAQ lists are registered here); None for a
+        source fed with :meth:`push` (``railcal replay``: samples decoded from a log).
     :param inputs: from :func:`xcp_inputs`.
     """
 
@@ -160,11 +161,13 @@ class XcpSource:
                 names = polls.setdefault(inp.poll_s, [])  # type: ignore[arg-type]
             if inp.measurement.name not in names:
                 names.append(inp.measurement.name)
-        for event, names in daq.items():
-            session.add_daq(event, names, self._daq_sample)
-        self._polls = [_Poll(p, names) for p, names in sorted(polls.items())]
+        if session is not None:
+            for event, names in daq.items():
+                session.add_daq(event, names, self._daq_sample)
+        self._polls = [_Poll(p, names) for p, names in sorted(polls.items())] if session is not None else []
         self._closed = False
-        session.attach(self)
+        if session is not None:
+            session.attach(self)
 
     # -- for the daemon (its thread)
 
@@ -233,7 +236,8 @@ class XcpSource:
         if self._closed:
             return
         self._closed = True
-        self.session.release()
+        if self.session is not None:
+            self.session.release()
 
     def counters(self) -> dict:
         return {"xcp_samples_daq": self.stats.samples["daq"], "xcp_samples_poll": self.stats.samples["poll"],
@@ -241,9 +245,13 @@ class XcpSource:
 
     # -- producers (other threads): only the queue
 
-    def _put(self, mode: str, values: dict[str, float]) -> None:
+    def push(self, mode: str, values: dict[str, float], t: float) -> None:
+        """Queue a sample received at ``t`` (s, the frame clock) from elsewhere (a log); :meth:`drain` feeds it."""
+        self._put(mode, values, t)
+
+    def _put(self, mode: str, values: dict[str, float], t: float | None = None) -> None:
         self.stats.samples[mode] += 1
-        self.queue.put((time.time(), values))
+        self.queue.put((time.time() if t is None else t, values))
         wake = self.wake
         if wake is not None:
             wake()
