@@ -301,6 +301,29 @@ class Characteristic:
         """The physical value the ECU will hold after writing ``physical`` (raw rounding)."""
         return self.decode(self.encode(physical))
 
+    def resolution(self, physical: float) -> float:
+        """The step of the stored value at ``physical``: the physical distance to the neighbouring
+        raw values (the larger one, so a non-linear COMPU_METHOD is covered) in the data type; for a
+        float type the distance to the next representable raw value.
+
+        :raises A2lValueError: ``physical`` has no raw value.
+        """
+        conv, enc = self.conversion, self.encoding
+        raw = conv.to_raw(float(physical))
+        if not math.isfinite(raw):
+            raise A2lValueError(self.path, self.name, f"{physical!r} has no raw value ({conv.name})")
+        if enc.is_float:
+            ftype = np.float32 if enc.size == 4 else np.float64
+            r = ftype(raw)
+            neighbours = [float(np.nextafter(r, ftype(np.inf))), float(np.nextafter(r, ftype(-np.inf)))]
+            base = float(r)
+        else:
+            lo, hi = enc.raw_range
+            base = float(min(max(int(round(raw)), lo), hi))
+            neighbours = [v for v in (base + 1, base - 1) if lo <= v <= hi]
+        p0 = conv.to_physical(base)
+        return max(abs(conv.to_physical(v) - p0) for v in neighbours)
+
 
 @dataclass(frozen=True)
 class Measurement:
