@@ -119,8 +119,7 @@ class XcpSession:
         """errors of the session's own (:data:`SESSION_CODES`), besides the master's by ERR_* name"""
         self.last_error: XcpError | None = None
         self.master = None
-        self.frame_tap: Callable[[can.Message], None] | None = None
-        """every XCP frame sent or received (a copy, from the master's threads), e.g. the daemon's recording"""
+        self._frame_tap: Callable[[can.Message], None] | None = None
         self._clients: list[SessionClient] = []
         self._daq: dict[int, list[str]] = {}
         self._daq_sinks: dict[str, list[Callable[[str, dict[str, float], float], None]]] = {}
@@ -163,14 +162,21 @@ class XcpSession:
                                 connect_retries=s.connect_retries, seed_key=self.seed_key, readback=s.readback,
                                 daq=dict(self._daq) or None, on_daq=self._on_daq if self._daq else None,
                                 bus_kwargs=self.bus_kwargs)
-        self.master.frame_tap = self._tap
+        self.master.frame_tap = self._frame_tap
         self._thread.start()
         return self
 
-    def _tap(self, msg: can.Message) -> None:
-        tap = self.frame_tap
-        if tap is not None:
-            tap(msg)
+    @property
+    def frame_tap(self) -> Callable[[can.Message], None] | None:
+        """Called with every XCP frame sent or received (a copy, from the master's threads), e.g.
+        the daemon's recording; may be set before or after :meth:`start`."""
+        return self._frame_tap
+
+    @frame_tap.setter
+    def frame_tap(self, tap: Callable[[can.Message], None] | None) -> None:
+        self._frame_tap = tap
+        if self.master is not None:
+            self.master.frame_tap = tap
 
     def notify(self) -> None:
         """Wake the worker (new work)."""
