@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 from typing import Annotated, Optional
 
@@ -30,7 +31,9 @@ def command(
     """The running daemon's state, from its frames on the bus and its state directory.
 
     Learning state, freeze reasons, faults, theta (RC_Status/RC_Theta) and the learned theta per cell
-    in the state directory (read only). Exit 0 if a status frame was seen, 1 if the daemon is silent,
+    in the state directory (read only). On the XCP route theta is the read-back among the XCP frames,
+    and the XCP link (connected, reconnecting, no_response, silent; errors by name) is judged over
+    the whole --timeout window. Exit 0 if a status frame was seen, 1 if the daemon is silent,
     2 if the bus cannot be opened (the state directory is printed in every case).
     """
     if instance:
@@ -43,6 +46,7 @@ def command(
     bus_cfg = bus_section(cfg, interface, channel)
     frames = DaemonFrames.from_config(cfg, DbcSet.load(cfg.dbc_paths(config.parent)), base_dir=config.parent)
     identity = StateIdentity.from_config(cfg, getattr(frames.route, "frame_id", None))
+    link = _link_monitor(frames) if cfg.output.route == "xcp" else None
     bus_error = None
     listened = 0.0
     try:
@@ -51,7 +55,7 @@ def command(
         bus_error = str(exc)
     else:
         try:
-            listened = listen_daemon(bus, frames, timeout)
+            listened = listen_daemon(bus, frames, timeout) if link is None else _listen_xcp(bus, frames, link, timeout)
         finally:
             bus.shutdown()
     sdir = state_dir or cfg.state.directory
@@ -59,6 +63,9 @@ def command(
         sdir = config.parent / sdir
     report = status_report(frames, listened, read_state_dir(sdir, identity))
     report["bus"]["interface"], report["bus"]["channel"] = bus_cfg.interface, bus_cfg.channel
+    if link is not None:
+        st = frames.status
+        report["xcp"] = link.report(st.freeze_reason if st else None, st.fault_bits if st else None)
     if bus_error:
         report["bus"]["error"] = bus_error
     save_json(json_file, report)
@@ -74,8 +81,16 @@ def command(
         else:
             rows = [("daemon", bus_error or f"SILENT: no RC_Status within {timeout:g} s")]
         if b["theta_seen"]:
-            rows.append(("theta (RC_Theta)", f"{b['theta']:.4f} cell {b['cell']} "
-                                             f"{'valid' if b['theta_valid'] else 'HOLD/INVALID'}"))
+            where_theta = "XCP read-back" if link is not None else "RC_Theta"
+            rows.append((f"theta ({where_theta})", f"{b['theta']:.4f} cell {b['cell']} "
+                                                   f"{'valid' if b['theta_valid'] else 'HOLD/INVALID'}"))
+        if link is not None:
+            x = report["xcp"]
+            detail = [f"{k} {v}" for k, v in x["errors_by_code"].items()] + \
+                ([f"{x['unanswered']} unanswered"] if x["unanswered"] else [])
+            rows.append(("XCP link", f"{x['link']} ({x['commands']} commands, {x['responses']} answers, "
+                                     f"{x['connects']} CONNECT, {x['daq_packets']} DAQ in {listened:.1f} s)"))
+            rows.append(("XCP errors", f"{x['errors']}" + (f" ({', '.join(detail)})" if detail else "")))
         console.print(summary_table(f"railcal on {where}", rows))
         srows = [("directory", s["directory"])]
         if s["used"]:
@@ -87,3 +102,24 @@ def command(
         typer.echo(f"error: {bus_error}", err=True)
         raise typer.Exit(EXIT_USAGE)
     raise typer.Exit(EXIT_OK if report["daemon_running"] else EXIT_FAIL)
+
+
+def _link_monitor(frames: DaemonFrames):
+    from railcal.xcp.linkmon import XcpLinkMonitor
+
+    ids = frames.route.a2l.can
+    return XcpLinkMonitor((ids.master_id, ids.master_extended), (ids.slave_id, ids.slave_extended))
+
+
+def _listen_xcp(bus, frames: DaemonFrames, link, timeout_s: float) -> float:
+    """The XCP route: listen the whole ``timeout_s`` (the link is judged over a window), every frame
+    to the daemon's decoders and to the link monitor."""
+    t0 = time.monotonic()
+    end = t0 + timeout_s
+    while (now := time.monotonic()) < end:
+        msg = bus.recv(timeout=min(0.05, end - now))
+        if msg is not None:
+            t = time.time()
+            link.feed(msg, t)
+            frames.feed(msg, t)
+    return time.monotonic() - t0

@@ -714,6 +714,10 @@ class A2l:
             return Axis(kind="FIX_AXIS", input_quantity=ad.inputQuantity or "", count=n, address=None,
                         extension=0, encoding=None, conversion=conv, fixed_raw=raw,
                         lower=float(ad.lowerLimit), upper=float(ad.upperLimit))
+        if ad.attribute == "STD_AXIS":
+            raise A2lUnsupportedError(self.path, owner, f"axis {'XYZ45'[index]} is a STD_AXIS (breakpoints stored "
+                                      "inside the characteristic's record layout): not supported; railcal writes "
+                                      "CURVE/MAP characteristics with COM_AXIS (an AXIS_PTS object) or FIX_AXIS axes")
         raise A2lUnsupportedError(self.path, label, f"{ad.attribute} not supported (COM_AXIS or FIX_AXIS)")
 
     def axis_pts(self, name: str) -> Axis:

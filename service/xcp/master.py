@@ -145,12 +145,31 @@ class MasterStats:
 
 
 class _DaqSink(DaqOnlinePolicy):
-    """pyxcp's on-line DAQ policy feeding decoded samples to railcal's callback."""
+    """pyxcp's on-line DAQ policy feeding decoded samples to railcal's callback.
+
+    pyxcp's receive thread hands every frame to the policy's C++ ``feed`` from the moment the
+    master's transport starts, but the policy's decoder exists only once ``setup()`` has called
+    ``set_parameters``. A DAQ packet in between (the slave still sending the lists of the previous
+    session while railcal reconnects) crashed the process (SIGSEGV in pyxcp 0.29's
+    ``process_response``). Frames are therefore dropped here until the decoder is set up.
+    """
 
     def __init__(self, lists: list, on_list: Callable[[int, int, list], None]) -> None:
         super().__init__(lists, logger=logging.getLogger("pyxcp.daq_stim"))
         self.pid_off = False  # DaqProcessor sets it only on its get_application() path
         self._on_list = on_list
+        self._ready = False
+        self.dropped_before_setup = 0
+
+    def set_parameters(self, params) -> None:
+        super().set_parameters(params)
+        self._ready = True
+
+    def feed(self, category, counter, timestamp, payload) -> None:
+        if not self._ready:
+            self.dropped_before_setup += 1
+            return
+        super().feed(category, counter, timestamp, payload)
 
     def on_daq_list(self, daq_list_num: int, timestamp0: int, timestamp1: int, payload: list) -> None:
         try:
@@ -421,20 +440,33 @@ class XcpMaster:
 
     @_atomic
     def upload(self, address: int, length: int, extension: int = 0) -> bytes:
-        """Read raw bytes: SHORT_UPLOAD per MAX_CTO - 1 bytes (``readback="short_upload"``) or SET_MTA + UPLOAD."""
+        """Read raw bytes: SHORT_UPLOAD per MAX_CTO - 1 bytes (``readback="short_upload"``) or SET_MTA + UPLOAD.
+
+        :raises XcpError: ``SHORT_RESPONSE`` when a positive response carries fewer bytes than asked
+            for (an answer to another command paired with this one: the link is marked disconnected,
+            the session starts a new one); the link's errors as named codes.
+        """
         m = self._require("UPLOAD")
         step = self.max_cto - 1
         out = bytearray()
         if self.readback == "short_upload":
             for k in range(0, length, step):
                 n = min(step, length - k)
-                out += self._call("SHORT_UPLOAD", m.shortUpload, n, address + k, extension)[:n]
+                out += self._checked_length("SHORT_UPLOAD", n, self._call("SHORT_UPLOAD", m.shortUpload, n,
+                                                                        address + k, extension))
         else:
             self._call("SET_MTA", m.setMta, address, extension)
             for k in range(0, length, step):
                 n = min(step, length - k)
-                out += self._call("UPLOAD", m.upload, n)[:n]
+                out += self._checked_length("UPLOAD", n, self._call("UPLOAD", m.upload, n))
         return bytes(out)
+
+    def _checked_length(self, command: str, n: int, data) -> bytes:
+        data = bytes(data or b"")
+        if len(data) < n:
+            self.connected = False  # a later answer would pair with the next command
+            raise self._fail(XcpError("SHORT_RESPONSE", command, f"{len(data)} of {n} bytes in the response"))
+        return data[:n]
 
     # -- characteristics
 

@@ -15,11 +15,9 @@ import subprocess
 from pathlib import Path
 
 import can
-import numpy as np
 import pytest
 
-from conftest import ECU_SPEED, daemon_config, running_daemon, subprocess_env
-from railcal.config import DaemonConfig
+from conftest import ECU_SPEED, running_daemon, subprocess_env
 from railcal.daemon.service import Daemon
 from railcal.diag.records import read_record
 from railcal.diag.replay import replay_log
@@ -27,27 +25,11 @@ from railcal.sim.ecu import EcuSimulator
 from railcal.sim.xcp_slave import XcpSlave
 from railcal.xcp.a2l import A2l
 from railcal.xcp.daqlog import XcpLogDecoder
+from xcp_helpers import config_toml, xcp_config
 
 ROOT = Path(__file__).resolve().parents[2]
 ECU_A2L = ROOT / "dbc" / "railcal-ecu.a2l"
-DAQ = {"cycle_counter": "Eng_CycleCounter", "engine_speed": "Eng_Speed", "fuel_desired": "Eng_FuelDesired",
-       "exhaust_o2": "Lambda", "lambda_state": "Lambda_State"}
 CYCLES = 400
-
-
-def xcp_config(scenario, tmp: Path, channel: str, frames: Path) -> DaemonConfig:
-    """Paper case 1 with theta in InjCorr_Theta and the engine inputs by DAQ (as test_xcp_route's daemon test)."""
-    d = daemon_config(scenario, tmp / "state", channel).model_dump()
-    for name, meas in DAQ.items():
-        d["inputs"][name] = {"a2l_measurement": meas, **({"quantity": "lambda"} if name == "exhaust_o2" else {})}
-    d["output"].update(route="xcp", xcp={"a2l": "builtin:railcal-ecu.a2l", "characteristic": "InjCorr_Theta",
-                                         "timeout_ms": 100, "reconnect_backoff_s": [0.1, 0.5],
-                                         "cycle_ref_characteristic": "InjCorr_ThetaCycleRef"})
-    d["learning"].update(theta_min=0.5, theta_max=1.5)
-    for echo in ("theta_applied", "theta_applied_ref", "theta_source"):
-        d["inputs"].pop(echo, None)
-    d["record"] = {"frames": str(frames), "cycles_csv": str(tmp / "cycles.csv")}
-    return DaemonConfig.model_validate(d)
 
 
 @pytest.fixture(scope="module")
@@ -139,7 +121,7 @@ def test_replay_without_the_xcp_frames_says_why(recorded, a2l, tmp_path):
     assert rp.rows == [] and "recorded without the XCP frames" in rp.xcp_problem
     assert "cycle_counter" in rp.xcp_problem and "engine_speed" in rp.xcp_problem
     cfg_file = recorded["tmp"] / "replay.toml"
-    cfg_file.write_text(_toml(recorded["cfg"]))
+    cfg_file.write_text(config_toml(recorded["cfg"]))
     r = subprocess.run(["railcal", "replay", str(bare), "--config", str(cfg_file), "--json"], capture_output=True,
                        text=True, env=subprocess_env(), timeout=300)
     assert r.returncode == 1, r.stderr
@@ -194,36 +176,6 @@ def test_decoder_polls_and_the_daq_layout_of_a_live_session(a2l, channel, tmp_pa
         assert all(math.isclose(v[n], g[n], rel_tol=1e-12) for n in g)
     assert ("poll", {"Exh_Pressure": value}) in decoded and value == pytest.approx(181.5, abs=0.1)
     assert dec.stats.setups == 1 and dec.stats.undecodable == 0 and dec.problem() is None
-
-
-def _toml(cfg: DaemonConfig) -> str:
-    """The config as TOML (tests only: plain tables, strings, numbers, lists, booleans)."""
-    data = json.loads(cfg.model_dump_json(exclude_none=True))
-    out: list[str] = []
-
-    def value(v) -> str:
-        if isinstance(v, bool):
-            return "true" if v else "false"
-        if isinstance(v, (int, float)):
-            return repr(v)
-        if isinstance(v, str):
-            return json.dumps(v)
-        if isinstance(v, list):
-            return "[" + ", ".join(value(x) for x in v) + "]"
-        raise TypeError(v)
-
-    def table(prefix: str, d: dict) -> None:
-        scalars = {k: v for k, v in d.items() if not isinstance(v, dict)}
-        if prefix:
-            out.append(f"[{prefix}]")
-        out.extend(f"{json.dumps(k) if not k.isidentifier() else k} = {value(v)}" for k, v in scalars.items()
-                   if not (isinstance(v, list) and any(isinstance(x, dict) for x in v)))
-        for k, v in d.items():
-            if isinstance(v, dict):
-                table(f"{prefix}.{k}" if prefix else k, v)
-
-    table("", data)
-    return "\n".join(out) + "\n"
 
 
 def test_the_recorder_wiring_in_the_daemon(recorded):

@@ -613,7 +613,10 @@ def test_daemon_learns_over_xcp_freezes_while_the_ecu_is_mute_and_resumes(scenar
     assert set(np.round(rec.theta, 6)) <= {1.0} | set(np.round(rec.theta, 6)[source == THETA_RAILCAL])
     assert abs(actual[-100:].mean() - 20.0) < 0.2 and source[-1] == THETA_RAILCAL  # learning resumed
     # the mute costs one reconnect; a loaded machine may add a late answer (a timeout) of its own
-    assert counters["xcp_reconnects"] >= 1 and set(counters["xcp_errors_by_code"]) <= {"ERR_TIMEOUT", "OUT_OF_SEQUENCE", "READBACK_MISMATCH"}
+    # (a late answer paired with a read-back: SHORT_RESPONSE from the master's length check, or a
+    # mismatch of the right length, OUT_OF_SEQUENCE)
+    assert counters["xcp_reconnects"] >= 1 and set(counters["xcp_errors_by_code"]) <= {
+        "ERR_TIMEOUT", "OUT_OF_SEQUENCE", "READBACK_MISMATCH", "SHORT_RESPONSE"}
     assert counters["xcp_readback_mismatches"] <= counters["xcp_errors_by_code"].get("OUT_OF_SEQUENCE", 0)
     assert counters["xcp_writes"] >= 1000 and daemon.xcp.session.state == "closed"
     assert slave.read_theta() == 1.0  # the daemon stopped: the neutral value

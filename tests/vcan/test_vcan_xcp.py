@@ -161,22 +161,27 @@ def log_events(proc: Proc) -> list[dict]:
 def test_daemon_over_xcp_slave_muted_two_seconds_freezes_reconnects_and_converges(tmp_path):
     cfg = write_config(tmp_path)
     railcal = shutil.which("railcal") or "railcal"
-    chk = subprocess.run([railcal, "check-config", str(cfg)], capture_output=True, text=True, timeout=300)
-    assert chk.returncode == 0, chk.stdout + chk.stderr
-    # the ECU first: the daemon's XCP session connects to it once its bus is up
-    e = Proc([railcal, "ecu-sim", "-s", "paper-case1", "--interface", INTERFACE, "--channel", CHANNEL,
-              "--speed", str(SPEED), "--cycles", str(CYCLES), "--lockstep-ms", "400",
-              "--xcp", "--xcp-cycle-ref", "InjCorr_ThetaCycleRef", "--xcp-fallback-ms", "500",
-              "--xcp-mute", f"{MUTE_AT}:{MUTE_S:g}",
-              "--json-file", str(tmp_path / "ecu.json"), "--csv", str(tmp_path / "ecu.csv")], tmp_path / "ecu.log")
+    # (check-config of this file is a host test's job: each Python start costs a minute under emulation)
     status = StatusListener()
+    # the daemon first: it retries CONNECT with backoff until the slave answers; an ECU started first
+    # would run its cycles (lockstep times out) while the daemon is still importing
     d = Proc([railcal, "run", "--config", str(cfg)], tmp_path / "daemon.log")
+    e: Proc | None = None
     try:
-        assert wait_for(lambda: "xcp link up" in d.text() or d.p.poll() is not None, 240), d.tail()
+        assert wait_for(lambda: "bus open" in d.text() or d.p.poll() is not None, 600), d.tail()
         assert d.p.poll() is None, d.tail()
-        assert e.p.wait(900) == 0, e.tail()
+        e = Proc([railcal, "ecu-sim", "-s", "paper-case1", "--interface", INTERFACE, "--channel", CHANNEL,
+                  "--speed", str(SPEED), "--cycles", str(CYCLES), "--lockstep-ms", "400",
+                  "--xcp", "--xcp-cycle-ref", "InjCorr_ThetaCycleRef", "--xcp-fallback-ms", "500",
+                  "--xcp-mute", f"{MUTE_AT}:{MUTE_S:g}",
+                  "--json-file", str(tmp_path / "ecu.json"), "--csv", str(tmp_path / "ecu.csv")], tmp_path / "ecu.log")
+        assert wait_for(lambda: "xcp link up" in d.text() or d.p.poll() is not None or e.p.poll() is not None,
+                        600), d.tail() + "\n--- ecu-sim:\n" + e.tail()
+        assert d.p.poll() is None, d.tail()
+        assert e.p.wait(1800) == 0, e.tail()
     finally:
-        e.stop()
+        if e is not None:
+            e.stop()
         rc = d.stop()
         status.stop()
     assert rc == 0, d.tail()
