@@ -35,7 +35,7 @@ CMD = {0xFF: "CONNECT", 0xD6: "FREE_DAQ", 0xD5: "ALLOC_DAQ", 0xD4: "ALLOC_ODT", 
        0xE2: "SET_DAQ_PTR", 0xE1: "WRITE_DAQ", 0xE0: "SET_DAQ_LIST_MODE", 0xDA: "GET_DAQ_PROCESSOR_INFO",
        0xD9: "GET_DAQ_RESOLUTION_INFO", 0xF4: "SHORT_UPLOAD", 0xE3: "CLEAR_DAQ_LIST"}
 """The commands whose positive response changes what the decoder knows (XCP 1.x command codes)."""
-_TS_SIZE = {0: 0, 1: 1, 2: 2, 3: 4}
+_TS_SIZE = {0: 0, 1: 1, 2: 2, 4: 4}
 """GET_DAQ_RESOLUTION_INFO TIMESTAMP_MODE bits 0-2 -> timestamp bytes"""
 _ID_FIELD = {0: 1, 1: 2, 2: 3, 3: 4}
 """DAQ_KEY_BYTE identification field type (bits 6-7) -> bytes before the data"""
