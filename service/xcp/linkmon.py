@@ -9,10 +9,12 @@ unanswered, and combines them with the daemon's own status bits (``Freeze.XCP`` 
 ``connected``     answers flow and the daemon reports no XCP error
 ``reconnecting``  the daemon reports an XCP error, or CONNECTs go unanswered / keep being repeated
 ``no_response``   commands seen, not one answered (a silent or absent ECU)
-``silent``        no XCP frame at all within the window (no daemon on this route, or it is stopped)
+``silent``        no XCP frame at all within the window and no XCP error reported (no daemon on this
+                  route, or it is stopped)
 
 The XCP protocol is followed only as far as this needs (one outstanding command on XCP on CAN; the
-first byte of a response is 0xFF positive, 0xFE error with the code next).
+first byte of a response is 0xFF positive, 0xFE error with the code next; DAQ packets, events and
+service requests, PID < 0xFE, are no answers).
 """
 
 from __future__ import annotations
@@ -43,7 +45,10 @@ class LinkCounts:
     negative: Counter = field(default_factory=Counter)
     """negative responses by ``ERR_*`` name"""
     unanswered: int = 0
-    """commands followed by another command without an answer between (a timeout of the master)"""
+    """commands the slave did not answer (timeouts of the master): commands less answers, the
+    last command of the window not counted (its answer may come after it). Counted, not paired:
+    a listener may see the next command before the answer to the previous one (each receiver of a
+    frame gets it in turn)."""
     daq_packets: int = 0
     connects_answered: int = 0
     last_answer: float | None = None
@@ -68,8 +73,6 @@ class XcpLinkMonitor:
         d = bytes(msg.data)
         c = self.counts
         if key == self.request:
-            if self._pending is not None:
-                c.unanswered += 1
             c.commands += 1
             if d[0] == 0xFF:
                 c.connects += 1
@@ -87,13 +90,14 @@ class XcpLinkMonitor:
                 return  # DAQ, events, service requests: not the answer to a command
             self._pending = None
             c.last_answer = msg.timestamp if t is None else t
+        c.unanswered = max(0, c.commands - c.positive - sum(c.negative.values()) - (self._pending is not None))
 
     def state(self, freeze: int | None = None, faults: int | None = None) -> str:
         """The link state (module docstring) from the frames and the daemon's status bits, if seen."""
         c = self.counts
-        if not c.commands and not c.positive and not c.daq_packets:
-            return "silent"
         reported_error = faults is not None and bool(faults & Fault.XCP_ERROR)
+        if not c.commands and not c.positive and not c.daq_packets:
+            return "reconnecting" if reported_error else "silent"  # a daemon between two CONNECT attempts
         if c.commands and not c.positive and not c.negative:
             return "reconnecting" if c.connects or reported_error else "no_response"
         if reported_error or (freeze is not None and freeze & Freeze.XCP and c.connects):

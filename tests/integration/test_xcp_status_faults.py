@@ -65,15 +65,15 @@ def test_status_shows_the_xcp_link_connected_then_reconnecting(scenario, tmp_pat
             code, rep = status_json(cfg_file)
             assert code == 0 and rep["daemon_running"]
             x = rep["xcp"]
-            assert x["link"] == "connected" and x["errors"] == 0 and x["errors_by_code"] == {}
+            assert x["link"] == "connected" and x["errors"] == 0 and x["errors_by_code"] == {}, x
             assert x["responses"] > 10 and x["daq_packets"] > 2 and x["daemon_reports_xcp_error"] is False
             assert rep["bus"]["theta_seen"] and 0.5 <= rep["bus"]["theta"] <= 1.5  # theta from the read-back
-            slave.mute(4.0)
+            slave.mute(10.0)  # long enough for status to start up and listen inside it
             assert wait_until(lambda: daemon.xcp.session.state == "reconnecting", 10)
-            code, rep = status_json(cfg_file, 1.0)
+            code, rep = status_json(cfg_file, 3.0)
             x = rep["xcp"]
             assert x["link"] == "reconnecting", x
-            assert x["connects"] >= 1 and x["unanswered"] >= 1 and x["errors"] >= 1 and x["responses"] == 0
+            assert x["connects"] >= 1 and x["unanswered"] >= 1 and x["errors"] >= 1 and x["responses"] == 0, x
             assert x["daemon_reports_xcp_error"] is True and "xcp" in rep["bus"]["freeze"]
             assert wait_until(lambda: daemon.xcp.session.state == "connected", 15)
             assert wait_until(lambda: status_json(cfg_file, 1.0)[1]["xcp"]["link"] == "connected", 20, poll=0.1)
