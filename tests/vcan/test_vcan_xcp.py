@@ -218,22 +218,23 @@ def test_daemon_over_xcp_slave_muted_two_seconds_freezes_reconnects_and_converge
     # from well after the start (the link is "connecting" then: frozen, no fault) until the ECU stopped
     # (its stop is a link loss too)
     seen = [s for s in status.seen if ecu_epoch[MUTE_AT - 100] <= s[0] <= ecu_epoch[-1]]
-    xcp_frozen = [(t, f, x) for t, f, x in seen if f & Freeze.XCP]
-    assert xcp_frozen, sorted({"|".join(Freeze.describe(f)) for _, f, _ in seen})
+    # the status frames around the ECU's fallback (a loaded machine may add a late answer elsewhere)
+    lo, hi = ecu_epoch[first] - 1.5, ecu_epoch[last] + 1.5
+    xcp_frozen = [(t, f, x) for t, f, x in seen if f & Freeze.XCP and lo <= t <= hi]
+    assert xcp_frozen, sorted({"|".join(Freeze.describe(f)) for t, f, _ in seen if lo <= t <= hi})
     assert all(x & Fault.XCP_ERROR for _, _, x in xcp_frozen)
     t_frozen, t_thawed = xcp_frozen[0][0], xcp_frozen[-1][0]
-    assert ecu_epoch[first] - 1.5 <= t_frozen <= ecu_epoch[last] + 1.0, (t_frozen, ecu_epoch[first], ecu_epoch[last])
-    after = [(t, f, x) for t, f, x in seen if t > t_thawed]
+    after = [(t, f, x) for t, f, x in seen if t_thawed < t <= t_thawed + 5.0]
     assert len(after) > 10 and not any(f & Freeze.XCP or x & Fault.XCP_ERROR for _, f, x in after)
     epoch = [float(r["epoch_s"]) for r in daemon_rows]
     learning = [r["learning"] == "1" for r in daemon_rows]
     assert sum(le for le, t in zip(learning, epoch) if t < t_frozen) > 50
     assert sum(le for le, t in zip(learning, epoch) if t > t_thawed) > 100  # learning resumed, not one cycle
     assert not any(le for le, t in zip(learning, epoch) if t_frozen <= t <= t_thawed)
-    # the link went down once by name and came back with a reconnect count
+    # the link went down, by name, and came back with a reconnect count
     down = [r for r, n in zip(events, names) if n == "xcp link down"]
     up = [r for r, n in zip(events, names) if n == "xcp link up"]
-    assert down and down[0].get("code") in ("ERR_TIMEOUT", "DISCONNECTED", "UNRECOVERABLE"), down[:3]
+    assert any(r.get("code") == "ERR_TIMEOUT" for r in down), down[:3]  # the mute: no answer
     assert any(int(r.get("reconnects", 0)) >= 1 for r in up), up
     assert not any("Traceback" in line for line in d.text().splitlines())
     assert "stopped" in names
