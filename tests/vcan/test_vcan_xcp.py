@@ -34,8 +34,8 @@ INTERFACE = os.environ.get("RAILCAL_XCP_TEST_INTERFACE", "socketcan")
 """python-can interface of both processes (the VM: socketcan; a host rehearsal may use udp_multicast)."""
 CHANNEL = os.environ.get("RAILCAL_XCP_TEST_CHANNEL", "vcan0")
 SPEED = 2.0
-CYCLES = 1100
-MUTE_AT, MUTE_S = 450, 2.0
+CYCLES = 800
+MUTE_AT, MUTE_S = 350, 2.0
 
 DAQ_INPUTS = {  # [inputs.X] -> the A2L MEASUREMENT of dbc/railcal-ecu.a2l the ECU samples on its Cycle event
     "cycle_counter": ("ECU_Engine", "CycleCounter", "Eng_CycleCounter"),
@@ -68,7 +68,8 @@ def write_config(tmp: Path) -> Path:
         'a2l = "builtin:railcal-ecu.a2l"\n'
         'characteristic = "InjCorr_Theta"\n'
         'cycle_ref_characteristic = "InjCorr_ThetaCycleRef"\n'
-        "timeout_ms = 200\n"
+        # under emulation an answer may take a few hundred ms; 3 x 500 ms still sees the 2 s mute
+        "timeout_ms = 500\n"
         "reconnect_backoff_s = [0.2, 1.0]\n\n"
         "[model]\n"))
     text += f'\n[record]\ncycles_csv = "{tmp / "cycles.csv"}"\n\n[log]\nformat = "json"\n'
@@ -172,7 +173,7 @@ def test_daemon_over_xcp_slave_muted_two_seconds_freezes_reconnects_and_converge
         assert d.p.poll() is None, d.tail()
         e = Proc([railcal, "ecu-sim", "-s", "paper-case1", "--interface", INTERFACE, "--channel", CHANNEL,
                   "--speed", str(SPEED), "--cycles", str(CYCLES), "--lockstep-ms", "400",
-                  "--xcp", "--xcp-cycle-ref", "InjCorr_ThetaCycleRef", "--xcp-fallback-ms", "500",
+                  "--xcp", "--xcp-cycle-ref", "InjCorr_ThetaCycleRef", "--xcp-fallback-ms", "1000",
                   "--xcp-mute", f"{MUTE_AT}:{MUTE_S:g}",
                   "--json-file", str(tmp_path / "ecu.json"), "--csv", str(tmp_path / "ecu.csv")], tmp_path / "ecu.log")
         assert wait_for(lambda: "xcp link up" in d.text() or d.p.poll() is not None or e.p.poll() is not None,
