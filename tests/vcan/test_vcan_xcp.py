@@ -146,6 +146,19 @@ class StatusListener:
         self.bus.shutdown()
 
 
+def keep_logs(tmp: Path) -> None:
+    """Copy the run's logs and records to out/vm/xcp/ (scripts/test's read-write share) when it exists:
+    the guest's tmp_path is gone with the VM, and a failure under emulation needs them."""
+    share = Path(__file__).resolve().parents[2] / "out" / "vm"
+    if not share.is_dir():
+        return
+    dst = share / "xcp"
+    dst.mkdir(exist_ok=True)
+    for name in ("daemon.log", "ecu.log", "ecu.csv", "ecu.json", "cycles.csv", "railcal.toml"):
+        if (tmp / name).is_file():
+            shutil.copyfile(tmp / name, dst / name)
+
+
 def log_events(proc: Proc) -> list[dict]:
     """The daemon's JSON log lines (railcal.logs), the others skipped."""
     out = []
@@ -185,6 +198,7 @@ def test_daemon_over_xcp_slave_muted_two_seconds_freezes_reconnects_and_converge
             e.stop()
         rc = d.stop()
         status.stop()
+    keep_logs(tmp_path)
     assert rc == 0, d.tail()
     summary = json.loads((tmp_path / "ecu.json").read_text())
     ecu = read_csv(tmp_path / "ecu.csv")
