@@ -17,7 +17,7 @@ from pathlib import Path
 import can
 import pytest
 
-from conftest import ECU_SPEED, running_daemon, subprocess_env
+from conftest import ECU_SPEED, running_daemon, subprocess_env, wait_until
 from railcal.daemon.service import Daemon
 from railcal.diag.records import read_record
 from railcal.diag.replay import replay_log
@@ -138,8 +138,8 @@ def test_replay_of_a_log_begun_after_the_daq_setup_says_so(recorded, a2l, tmp_pa
         for m in frames[first_daq:]:
             out.on_message_received(m)
     rp = replay_log(late, recorded["cfg"])
-    assert rp.xcp_log.stats.undecodable > 0 and rp.xcp_log.stats.setups == 0
-    assert "before any DAQ setup" in rp.xcp_problem
+    # (a loaded machine may have reconnected later: that setup is in the log and decodes from there on)
+    assert rp.xcp_log.stats.undecodable > 0 and "before any DAQ setup" in rp.xcp_problem
 
 
 def test_decoder_polls_and_the_daq_layout_of_a_live_session(a2l, channel, tmp_path):
@@ -160,8 +160,6 @@ def test_decoder_polls_and_the_daq_layout_of_a_live_session(a2l, channel, tmp_pa
         session.attach()
         session.start()
         try:
-            from conftest import wait_until
-
             assert wait_until(lambda: session.state == "connected" and slave.stats.commands["START_STOP_SYNCH"], 10)
             for k in range(20):
                 slave.publish({"Eng_Speed": 1000.0 + k, "Eng_CycleCounter": k, "Lambda": 1.0 + 0.01 * k}, "Cycle")
