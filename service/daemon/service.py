@@ -178,6 +178,8 @@ class Daemon:
         self.edge = BusEdge(cfg.bus, filters, bus_factory)
         self.on_cycle = on_cycle
         self.recorder = Recorder(cfg.record)
+        if self.xcp is not None:  # the XCP master's own frames go into the frame log too (replayable DAQ)
+            self.recorder.attach_xcp(self.xcp.session)
         self.notifier = notifier or Notifier()
         self.stats = DaemonStats()
         self.resets = report.state.resets if report.state is not None else 0

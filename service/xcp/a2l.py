@@ -301,6 +301,29 @@ class Characteristic:
         """The physical value the ECU will hold after writing ``physical`` (raw rounding)."""
         return self.decode(self.encode(physical))
 
+    def resolution(self, physical: float) -> float:
+        """The step of the stored value at ``physical``: the physical distance to the neighbouring
+        raw values (the larger one, so a non-linear COMPU_METHOD is covered) in the data type; for a
+        float type the distance to the next representable raw value.
+
+        :raises A2lValueError: ``physical`` has no raw value.
+        """
+        conv, enc = self.conversion, self.encoding
+        raw = conv.to_raw(float(physical))
+        if not math.isfinite(raw):
+            raise A2lValueError(self.path, self.name, f"{physical!r} has no raw value ({conv.name})")
+        if enc.is_float:
+            ftype = np.float32 if enc.size == 4 else np.float64
+            r = ftype(raw)
+            neighbours = [float(np.nextafter(r, ftype(np.inf))), float(np.nextafter(r, ftype(-np.inf)))]
+            base = float(r)
+        else:
+            lo, hi = enc.raw_range
+            base = float(min(max(int(round(raw)), lo), hi))
+            neighbours = [v for v in (base + 1, base - 1) if lo <= v <= hi]
+        p0 = conv.to_physical(base)
+        return max(abs(conv.to_physical(v) - p0) for v in neighbours)
+
 
 @dataclass(frozen=True)
 class Measurement:
@@ -691,6 +714,10 @@ class A2l:
             return Axis(kind="FIX_AXIS", input_quantity=ad.inputQuantity or "", count=n, address=None,
                         extension=0, encoding=None, conversion=conv, fixed_raw=raw,
                         lower=float(ad.lowerLimit), upper=float(ad.upperLimit))
+        if ad.attribute == "STD_AXIS":
+            raise A2lUnsupportedError(self.path, owner, f"axis {'XYZ45'[index]} is a STD_AXIS (breakpoints stored "
+                                      "inside the characteristic's record layout): not supported; railcal writes "
+                                      "CURVE/MAP characteristics with COM_AXIS (an AXIS_PTS object) or FIX_AXIS axes")
         raise A2lUnsupportedError(self.path, label, f"{ad.attribute} not supported (COM_AXIS or FIX_AXIS)")
 
     def axis_pts(self, name: str) -> Axis:

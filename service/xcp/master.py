@@ -39,6 +39,7 @@ from __future__ import annotations
 import logging
 import sys
 import threading
+import time
 import warnings
 from collections import Counter
 from collections.abc import Callable, Mapping, Sequence
@@ -144,18 +145,77 @@ class MasterStats:
 
 
 class _DaqSink(DaqOnlinePolicy):
-    """pyxcp's on-line DAQ policy feeding decoded samples to railcal's callback."""
+    """pyxcp's on-line DAQ policy feeding decoded samples to railcal's callback.
+
+    pyxcp's receive thread hands every frame to the policy's C++ ``feed`` from the moment the
+    master's transport starts, but the policy's decoder exists only once ``setup()`` has called
+    ``set_parameters``. A DAQ packet in between (the slave still sending the lists of the previous
+    session while railcal reconnects) crashed the process (SIGSEGV in pyxcp 0.29's
+    ``process_response``). Frames are therefore dropped here until the decoder is set up.
+    """
 
     def __init__(self, lists: list, on_list: Callable[[int, int, list], None]) -> None:
         super().__init__(lists, logger=logging.getLogger("pyxcp.daq_stim"))
         self.pid_off = False  # DaqProcessor sets it only on its get_application() path
         self._on_list = on_list
+        self._ready = False
+        self.dropped_before_setup = 0
+
+    def set_parameters(self, params) -> None:
+        super().set_parameters(params)
+        self._ready = True
+
+    def feed(self, category, counter, timestamp, payload) -> None:
+        if not self._ready:
+            self.dropped_before_setup += 1
+            return
+        super().feed(category, counter, timestamp, payload)
 
     def on_daq_list(self, daq_list_num: int, timestamp0: int, timestamp1: int, payload: list) -> None:
         try:
             self._on_list(daq_list_num, timestamp0, payload)
         except Exception as e:  # never let a sink error kill pyxcp's listener thread silently
             log.error("xcp daq sample dropped", extra={"error": f"{type(e).__name__}: {e}"})
+
+
+class _TappedBus:
+    """The master's bus as pyxcp sees it, every frame sent or received also handed to ``owner.frame_tap``
+    (the daemon's frame recording): pyxcp only calls ``send``, ``recv``, ``set_filters``, ``filters``,
+    ``state`` and ``shutdown``, all delegated. Sent frames are stamped with the wall clock (python-can
+    leaves a sent message's timestamp 0) and marked ``is_rx = False``."""
+
+    def __init__(self, bus: can.BusABC, owner: "XcpMaster") -> None:
+        self._bus = bus
+        self._owner = owner
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        self._bus.send(msg, timeout)
+        self._tap(msg, False)
+
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        msg = self._bus.recv(timeout)
+        if msg is not None:
+            self._tap(msg, True)
+        return msg
+
+    def _tap(self, msg: can.Message, rx: bool) -> None:
+        tap = self._owner.frame_tap
+        if tap is None:
+            return
+        copy = can.Message(timestamp=msg.timestamp if rx and msg.timestamp else time.time(),
+                           arbitration_id=msg.arbitration_id, is_extended_id=msg.is_extended_id,
+                           dlc=msg.dlc, data=bytes(msg.data), is_rx=rx,
+                           channel=msg.channel if msg.channel is not None else self._owner.channel)
+        try:
+            tap(copy)
+        except Exception as e:  # a recording problem must not break the link
+            log.error("xcp frame recording failed", extra={"error": f"{type(e).__name__}: {e}"})
+
+    def __getattr__(self, name: str):
+        return getattr(self._bus, name)
+
+    def __str__(self) -> str:
+        return str(self._bus)
 
 
 class XcpMaster:
@@ -201,6 +261,8 @@ class XcpMaster:
         self.protection: dict[str, bool] = {}
         self.slave_byte_order = "little"
         self.max_cto = 8
+        self.frame_tap: Callable[[can.Message], None] | None = None
+        """called with a copy of every frame the master sends or receives (any thread), if set"""
 
     # -- the call wrapper: one place where pyxcp's exceptions become railcal's
 
@@ -256,7 +318,7 @@ class XcpMaster:
             app = build_pyxcp_config(self.a2l, self.timeout_s, self.connect_retries, self.seed_key)
             self._daq = self._make_daq() if self._daq_spec else None
             try:
-                self._xcp = Master("can", config=app, policy=self._daq, transport_layer_interface=self._bus)
+                self._xcp = Master("can", config=app, policy=self._daq, transport_layer_interface=_TappedBus(self._bus, self))
                 self._xcp.__enter__()  # transport.connect(): filters, listener thread
             except Exception as e:
                 self._teardown()
@@ -378,20 +440,33 @@ class XcpMaster:
 
     @_atomic
     def upload(self, address: int, length: int, extension: int = 0) -> bytes:
-        """Read raw bytes: SHORT_UPLOAD per MAX_CTO - 1 bytes (``readback="short_upload"``) or SET_MTA + UPLOAD."""
+        """Read raw bytes: SHORT_UPLOAD per MAX_CTO - 1 bytes (``readback="short_upload"``) or SET_MTA + UPLOAD.
+
+        :raises XcpError: ``SHORT_RESPONSE`` when a positive response carries fewer bytes than asked
+            for (an answer to another command paired with this one: the link is marked disconnected,
+            the session starts a new one); the link's errors as named codes.
+        """
         m = self._require("UPLOAD")
         step = self.max_cto - 1
         out = bytearray()
         if self.readback == "short_upload":
             for k in range(0, length, step):
                 n = min(step, length - k)
-                out += self._call("SHORT_UPLOAD", m.shortUpload, n, address + k, extension)[:n]
+                out += self._checked_length("SHORT_UPLOAD", n, self._call("SHORT_UPLOAD", m.shortUpload, n,
+                                                                        address + k, extension))
         else:
             self._call("SET_MTA", m.setMta, address, extension)
             for k in range(0, length, step):
                 n = min(step, length - k)
-                out += self._call("UPLOAD", m.upload, n)[:n]
+                out += self._checked_length("UPLOAD", n, self._call("UPLOAD", m.upload, n))
         return bytes(out)
+
+    def _checked_length(self, command: str, n: int, data) -> bytes:
+        data = bytes(data or b"")
+        if len(data) < n:
+            self.connected = False  # a later answer would pair with the next command
+            raise self._fail(XcpError("SHORT_RESPONSE", command, f"{len(data)} of {n} bytes in the response"))
+        return data[:n]
 
     # -- characteristics
 
