@@ -73,7 +73,11 @@ def test_write_value_and_map_cell_read_back_and_count_frames(a2l, channel, slave
         assert wait_until(lambda: len(xcp_frames(cap, before)) >= 6, 5)
         cell_frames = xcp_frames(cap, before)
     assert n_value == 6 and len(cell_frames) == 6  # SET_MTA, DOWNLOAD, SHORT_UPLOAD, each answered
-    assert [f.data[0] for f in cell_frames] == [0xF6, 0xFF, 0xF0, 0xFF, 0xF4, 0xFF]
+    # the commands in order, each answered positively (a listener on python-can's virtual bus may
+    # see an answer before the command it answers: the sender puts its frame into the slave's queue
+    # before the listener's, and the slave can answer in between)
+    assert [f.data[0] for f in cell_frames if f.arbitration_id == MASTER_ID] == [0xF6, 0xF0, 0xF4]
+    assert [f.data[0] for f in cell_frames if f.arbitration_id == SLAVE_ID] == [0xFF, 0xFF, 0xFF]
     assert all(len(f.data) <= 8 for f in cell_frames)
     assert master.stats.writes == 2 and master.stats.readbacks == 2 and master.stats.readback_mismatches == 0
     values = master.read_characteristic("InjCorr_ThetaMap")
@@ -175,13 +179,13 @@ def test_no_slave_connect_times_out(a2l, channel):
 def test_locked_calibration_is_reported_and_unlocks_with_a_key(a2l, channel):
     key = lambda seed: bytes(b ^ 0x3C for b in seed)  # noqa: E731
     with XcpSlave(a2l, "virtual", channel, locked=RESOURCE_CALPAG, key_function=key) as s:
-        with XcpMaster(a2l, "virtual", channel, timeout_s=0.1) as m:
+        with XcpMaster(a2l, "virtual", channel, timeout_s=1.0) as m:  # answers expected: no tight timeout
             assert m.protection["calpag"]
             with pytest.raises(XcpLockedError) as e:
                 m.write_characteristic("InjCorr_Theta", 1.1)
             assert e.value.code == "ERR_ACCESS_LOCKED" and "seed & key" in str(e.value)
             assert s.stats.commands["DOWNLOAD"] == 0
-        with XcpMaster(a2l, "virtual", channel, timeout_s=0.1, seed_key=lambda resource, seed: key(seed)) as m:
+        with XcpMaster(a2l, "virtual", channel, timeout_s=1.0, seed_key=lambda resource, seed: key(seed)) as m:
             assert m.write_characteristic("InjCorr_Theta", 1.1) == pytest.approx(1.1, abs=1e-4)
             assert not m.protection["calpag"] and s.stats.commands["UNLOCK"] == 1
 
