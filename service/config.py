@@ -9,7 +9,6 @@ the same models a simulation scenario carries.
 from __future__ import annotations
 
 import math
-from importlib import resources
 from pathlib import Path
 from typing import Literal
 
@@ -17,6 +16,7 @@ from pydantic import Field, StrictBool, StrictFloat, StrictInt, StrictStr, field
 
 from railcal.codec.units import to_si
 from railcal.errors import ConfigError
+from railcal.shipped import BUILTIN_PREFIX, resolve
 from railcal.settings import (Backoff, CellsSection, EngineSection, GuardSection, InjectorSection, LearningSection, ModelSection,
                               Strict, load_toml_model)
 from railcal.xcp.settings import XcpInputSpec, XcpSection, input_source
@@ -47,7 +47,6 @@ only cycles whose applied theta is the one railcal sent (:mod:`railcal.daemon.ap
 ``reset_learning`` (``BENCH_Control.ResetLearning``): its rising edge 0 -> 1 resets the learned state.
 Required inputs may be a bus signal or a fixed value (exhaust p/T and intake O2 often are)."""
 
-BUILTIN_PREFIX = "builtin:"
 
 
 class InputSpec(XcpInputSpec):
@@ -273,15 +272,7 @@ class DaemonConfig(Strict):
 
     def dbc_paths(self, base: Path | None = None) -> list[Path]:
         """Resolve ``builtin:NAME`` to the shipped DBC and relative paths against ``base``."""
-        out = []
-        for item in self.dbc:
-            if item.startswith(BUILTIN_PREFIX):
-                res = resources.files("railcal.dbc") / item[len(BUILTIN_PREFIX):]
-                out.append(Path(str(res)))
-            else:
-                p = Path(item)
-                out.append(p if p.is_absolute() or base is None else base / p)
-        return out
+        return [resolve(item, base) for item in self.dbc]
 
 
 def load_config(path: str | Path) -> DaemonConfig:

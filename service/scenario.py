@@ -8,7 +8,6 @@ Shipped scenarios live in ``railcal/scenarios/*.toml`` and are addressed by name
 
 from __future__ import annotations
 
-from importlib import resources
 from pathlib import Path
 from typing import Any, Literal
 
@@ -28,6 +27,7 @@ from railcal.settings import (
     format_validation_error,
     load_toml_model,
 )
+from railcal.shipped import shipped_file, shipped_names
 
 MEASURED_SIGNALS = ("intake_pressure", "intake_temp", "exhaust_pressure", "exhaust_temp", "intake_o2", "speed")
 
@@ -208,8 +208,7 @@ class Scenario(Strict):
 
 def shipped_scenarios() -> list[str]:
     """Names of the scenarios shipped with railcal."""
-    files = resources.files("railcal.scenarios")
-    return sorted(p.name[:-5] for p in files.iterdir() if p.name.endswith(".toml"))
+    return shipped_names("railcal.scenarios", ".toml")
 
 
 def load_scenario(name_or_path: str | Path) -> Scenario:
@@ -219,7 +218,7 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
     """
     text = str(name_or_path)
     if text in shipped_scenarios():
-        res = resources.files("railcal.scenarios") / f"{text}.toml"
+        res = shipped_file(f"{text}.toml", "railcal.scenarios")
         return load_toml_model(Scenario, f"{text}.toml", res.read_text())
     path = Path(text)
     if not path.exists():

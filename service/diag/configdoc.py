@@ -28,7 +28,6 @@ import sys
 import tomllib
 import types
 from dataclasses import dataclass, field
-from importlib import resources
 from pathlib import Path
 from typing import Annotated, Any, Literal, Union, get_args, get_origin
 
@@ -41,6 +40,7 @@ from railcal.config import INPUTS, DaemonConfig
 from railcal.errors import ConfigError
 from railcal.scenario import Scenario
 from railcal.settings import format_validation_error
+from railcal.shipped import shipped_file
 
 REGENERATE = "python -m railcal.diag.configdoc"
 
@@ -520,11 +520,11 @@ def _merge(base: dict, extra: dict, replace: frozenset[str] = frozenset({"inputs
 
 
 def _bench_config() -> dict:
-    return tomllib.loads((resources.files("railcal.dbc") / "railcal-bench.toml").read_text())
+    return tomllib.loads(shipped_file("railcal-bench.toml").read_text())
 
 
 def _paper_scenario() -> dict:
-    return tomllib.loads((resources.files("railcal.scenarios") / "paper-case1.toml").read_text())
+    return tomllib.loads(shipped_file("paper-case1.toml", "railcal.scenarios").read_text())
 
 
 def check_example(model: type[BaseModel], base: dict, path: str, ex: Example) -> None:

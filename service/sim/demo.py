@@ -12,7 +12,6 @@ from __future__ import annotations
 import threading
 import uuid
 from collections.abc import Callable
-from importlib import resources
 from pathlib import Path
 from typing import Any
 
@@ -24,13 +23,14 @@ from railcal.config import DaemonConfig, load_config
 from railcal.daemon.service import Daemon
 from railcal.errors import ConfigError
 from railcal.scenario import Scenario
+from railcal.shipped import shipped_file
 from railcal.sim.ecu import EcuSimulator
 from railcal.sim.metrics import fuel_summary
 from railcal.sim.report import theta_figures
 
 
 def bench_config_path() -> Path:
-    return Path(str(resources.files("railcal.dbc") / "railcal-bench.toml"))
+    return shipped_file("railcal-bench.toml")
 
 
 EXHAUST_O2_CONCENTRATION = {"message": "LAMBDA_Status", "signal": "O2", "quantity": "o2_mole_fraction"}

@@ -60,7 +60,6 @@ import importlib.util
 import logging
 import math
 from collections.abc import Callable, Mapping
-from importlib import resources
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
 
@@ -68,11 +67,11 @@ from pydantic import Field, field_validator, model_validator
 
 from railcal.errors import ConfigError
 from railcal.settings import Backoff, Strict
+from railcal.shipped import resolve
 
 if TYPE_CHECKING:
     from railcal.xcp.a2l import A2l, Axis, Characteristic
 
-BUILTIN_PREFIX = "builtin:"
 
 COUNT_INPUTS = ("cycle_counter", "lambda_state", "learn_enable", "theta_applied_ref", "theta_source")
 """Inputs that are integer codes: an A2L MEASUREMENT feeding one must have an integer data type."""
@@ -186,11 +185,7 @@ def input_source(spec: Any) -> str:
 
 def a2l_path(section: XcpSection, base_dir: Path | None = None) -> Path:
     """The A2L file: ``builtin:NAME`` from the shipped ``dbc/``, else relative to ``base_dir``."""
-    item = section.a2l
-    if item.startswith(BUILTIN_PREFIX):
-        return Path(str(resources.files("railcal.dbc") / item[len(BUILTIN_PREFIX):]))
-    p = Path(item)
-    return p if p.is_absolute() or base_dir is None else base_dir / p
+    return resolve(section.a2l, base_dir)
 
 
 def load_a2l(section: XcpSection, base_dir: Path | None = None) -> "A2l":
