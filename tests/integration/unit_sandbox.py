@@ -184,10 +184,13 @@ exec "$@"
 
 
 def interpreter_trees() -> list[str]:
-    """Trees the test interpreter needs that the sandbox hides (a pyenv Python under /root)."""
+    """Trees the test needs that the sandbox hides: a pyenv Python under /root, and the clone itself
+    with its venv and the editable install's sources when CI clones under /tmp or /home (a bench
+    install lives in /opt or /usr, visible to the unit; BindReadOnlyPaths= would show these)."""
     hidden = ("/tmp", "/var/tmp", "/home", "/root")
     out = set()
-    for p in (sys.base_prefix, sys.prefix, os.path.dirname(os.path.realpath(sys.executable))):
+    repo = os.path.dirname(os.path.dirname(os.path.dirname(os.path.realpath(__file__))))
+    for p in (sys.base_prefix, sys.prefix, os.path.dirname(os.path.realpath(sys.executable)), repo):
         p = os.path.realpath(p)
         if any(p == h or p.startswith(h + "/") for h in hidden):
             out.add(p)
