@@ -33,7 +33,7 @@ import random
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
+from typing import Any, Callable
 
 import can
 from cantools.database.can import Message
@@ -421,40 +421,53 @@ class InputCodec:
             raw = values.get(ch.signal)
             if raw is None:
                 continue  # multiplexed message: signal not in this frame
-            try:
-                v = ch.convert(float(raw))
-            except (TypeError, ValueError, OverflowError):
-                self.rejections.add(ch.name, "decode")
+            v = judge_value(ch, raw, t, self.rejections)
+            if v is None:
                 bad = True
                 continue
-            if not math.isfinite(v):
-                self.rejections.add(ch.name, "non_finite")
-                bad = True
-                continue
-            if not (ch.lo <= v <= ch.hi):
-                self.rejections.add(ch.name, "range")
-                bad = True
-                continue
-            if ch.max_rate is not None and ch.last_value is not None:
-                dt = max(t - ch.last_time, 1e-3)
-                if abs(v - ch.last_value) > ch.max_rate * dt:
-                    ch.rate_strikes += 1
-                    if ch.rate_strikes < RATE_RESYNC:
-                        self.rejections.add(ch.name, "rate")
-                        bad = True
-                        continue
-                    # the RATE_RESYNC-th frame of a persisting level: the new baseline, if delivered
-                else:
-                    ch.rate_strikes = 0
             out.append((ch, v))
         if bad:  # one implausible signal refuses the whole frame: nothing of it is delivered
             self.rejections.add_implausible_frame(m.name)
             return []
         for ch, v in out:
-            ch.rate_strikes = 0
-            ch.last_value = v
-            ch.last_time = t
+            accept_value(ch, v, t)
         return out
+
+
+def judge_value(ch: Channel, raw: Any, t: float, rejections: Rejections) -> float | None:
+    """One value's checks, as every source applies them: conversion to SI, finite, the plausible
+    range, the rate limit (a level that persists for :data:`RATE_RESYNC` values becomes the new
+    baseline). The SI value, or None after counting the rejection by reason; nothing is committed
+    (a frame is accepted or refused whole: :func:`accept_value` then)."""
+    try:
+        v = ch.convert(float(raw))
+    except (TypeError, ValueError, OverflowError):
+        rejections.add(ch.name, "decode")
+        return None
+    if not math.isfinite(v):
+        rejections.add(ch.name, "non_finite")
+        return None
+    if not (ch.lo <= v <= ch.hi):
+        rejections.add(ch.name, "range")
+        return None
+    if ch.max_rate is not None and ch.last_value is not None:
+        dt = max(t - ch.last_time, 1e-3)
+        if abs(v - ch.last_value) > ch.max_rate * dt:
+            ch.rate_strikes += 1
+            if ch.rate_strikes < RATE_RESYNC:
+                rejections.add(ch.name, "rate")
+                return None
+            # the RATE_RESYNC-th value of a persisting level: the new baseline, if accepted
+        else:
+            ch.rate_strikes = 0
+    return v
+
+
+def accept_value(ch: Channel, v: float, t: float) -> None:
+    """Commit an accepted value: the rate limit's baseline."""
+    ch.rate_strikes = 0
+    ch.last_value = v
+    ch.last_time = t
 
 
 def _si_unit(dim: str) -> str:

@@ -30,7 +30,6 @@ socketcan and the virtual bus), so XCP and DBC inputs age on one clock.
 from __future__ import annotations
 
 import logging
-import math
 import queue
 import time
 from collections import Counter
@@ -38,7 +37,7 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
-from railcal.codec.inputs import RATE_RESYNC, Channel, Rejections
+from railcal.codec.inputs import Channel, Rejections, accept_value, judge_value
 from railcal.codec.units import to_si
 from railcal.config import INPUTS
 from railcal.errors import ConfigError
@@ -207,28 +206,10 @@ class XcpSource:
                 self.stats.values_fed += len(accepted)
 
     def _check(self, ch: Channel, raw: float, t: float) -> float | None:
-        """The codec's checks of one value (:meth:`railcal.codec.inputs.InputCodec.decode_reference`)."""
-        try:
-            v = ch.convert(float(raw))
-        except (TypeError, ValueError, OverflowError):
-            self.rejections.add(ch.name, "decode")
-            return None
-        if not math.isfinite(v):
-            self.rejections.add(ch.name, "non_finite")
-            return None
-        if not (ch.lo <= v <= ch.hi):
-            self.rejections.add(ch.name, "range")
-            return None
-        if ch.max_rate is not None and ch.last_value is not None:
-            dt = max(t - ch.last_time, 1e-3)
-            if abs(v - ch.last_value) > ch.max_rate * dt:
-                ch.rate_strikes += 1
-                if ch.rate_strikes < RATE_RESYNC:
-                    self.rejections.add(ch.name, "rate")
-                    return None
-        ch.rate_strikes = 0
-        ch.last_value = v
-        ch.last_time = t
+        """The codec's checks of one value (:func:`railcal.codec.inputs.judge_value`), committed at once."""
+        v = judge_value(ch, raw, t, self.rejections)
+        if v is not None:
+            accept_value(ch, v, t)
         return v
 
     def close(self) -> None:
