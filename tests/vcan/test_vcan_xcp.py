@@ -15,16 +15,14 @@ import json
 import os
 import re
 import shutil
-import signal
-import subprocess
 import threading
-import time
 from importlib import resources
 from pathlib import Path
 
 import can
 import cantools
 import pytest
+from test_vcan_integration import Proc, wait_for  # the vcan tests' process wrapper and event wait
 
 from railcal.codec.status import Fault, Freeze
 
@@ -85,41 +83,6 @@ def write_config(tmp: Path) -> Path:
     p = tmp / "railcal.toml"
     p.write_text(text)
     return p
-
-
-class Proc:
-    def __init__(self, args: list[str], log: Path):
-        self.log = log
-        self._f = open(log, "wb")  # noqa: SIM115
-        self.p = subprocess.Popen(args, stdout=self._f, stderr=subprocess.STDOUT)
-
-    def text(self) -> str:
-        if not self._f.closed:
-            self._f.flush()
-        return self.log.read_text(errors="replace")
-
-    def tail(self, n: int = 30) -> str:
-        return "\n".join(self.text().splitlines()[-n:])
-
-    def stop(self, sig=signal.SIGTERM, timeout=90.0) -> int:
-        if self.p.poll() is None:
-            self.p.send_signal(sig)
-            try:
-                self.p.wait(timeout)
-            except subprocess.TimeoutExpired:
-                self.p.kill()
-                self.p.wait()
-        self._f.close()
-        return self.p.returncode
-
-
-def wait_for(pred, timeout: float, step: float = 0.1) -> bool:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if pred():
-            return True
-        time.sleep(step)
-    return False
 
 
 def read_csv(path: Path) -> list[dict]:
