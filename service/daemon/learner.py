@@ -38,6 +38,9 @@ SKIP_ONLY = Freeze.APPLIED_DIFFERS
 
 MODEL_INPUTS = ("intake_pressure", "intake_temp", "exhaust_pressure", "exhaust_temp", "engine_speed",
                 "intake_o2", "fuel_desired")
+_PREDICTION_INPUTS = frozenset(MODEL_INPUTS + ("exhaust_o2",))
+"""what a cycle's prediction and error use: one of them stale freezes learning"""
+_MODEL_INPUT_SET = frozenset(MODEL_INPUTS)
 DEFAULTS = {"exhaust_pressure": None, "exhaust_temp": None, "intake_o2": None}
 
 
@@ -219,7 +222,7 @@ class Learner:
         """Process one engine cycle sample; never raises for bad data (it freezes instead)."""
         v = s.values
         freeze = self.external_freeze
-        used_stale = s.stale & set(MODEL_INPUTS + ("exhaust_o2",))
+        used_stale = s.stale & _PREDICTION_INPUTS
         if used_stale:
             freeze |= Freeze.STALE
         if not trusted:
@@ -310,7 +313,7 @@ class Learner:
 
     def _advance(self, s: CycleSample, stale: set[str] | frozenset[str]) -> None:
         v = s.values
-        if stale or any(k not in v for k in MODEL_INPUTS):
+        if stale or not _MODEL_INPUT_SET <= v.keys():
             self.model_valid = False
             return
         args = (v["intake_pressure"], v["intake_temp"], v["exhaust_pressure"], v["exhaust_temp"],
